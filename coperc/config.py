@@ -1,0 +1,341 @@
+"""Scenario files: schema, defaults and validation.
+
+A scenario is a YAML mapping whose sections map onto the frozen dataclasses below. Loading
+checks every key against the schema: an unknown key, a wrong type, an out-of-range value or a
+missing file raises `ScenarioError` whose message names the file, the key path and what was
+expected. Defaults are chosen to run on a 2-core laptop; every size scales up by config.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+
+
+class ScenarioError(ValueError):
+    """A scenario file is malformed; the message names the file and the key path."""
+
+
+def _spec(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
+          lo_open: bool = False, doc: str = "", factory: Any = None) -> Any:
+    """A dataclass field with validation bounds (inclusive unless `lo_open`) and a doc string."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+    if factory is not None:
+        return field(default_factory=factory, metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+LineupKind = Literal["controlled", "nearest"]
+Lighting = Literal["day", "dusk", "night"]
+FusionName = Literal["ego_only", "mean", "max", "baf", "attention",
+                     "fcooper", "attfuse", "v2vnet", "disconet"]
+
+
+@dataclass(frozen=True)
+class EnvSection:
+    """Which highway-env environment runs the traffic, and its own config overrides."""
+
+    id: Literal["intersection-v1", "highway-v0", "roundabout-v0", "merge-v0"] = _spec(
+        "intersection-v1", doc="highway-env environment id")
+    config: dict[str, Any] = _spec(factory=dict, doc="passed to highway-env's configure()")
+
+
+@dataclass(frozen=True)
+class CavSection:
+    """How many connected vehicles (CAVs) there are and how they are chosen."""
+
+    count: int = _spec(4, lo=1, hi=16, doc="number of connected vehicles")
+    choose: LineupKind = _spec(
+        "controlled", doc="'controlled': highway-env's controlled vehicles first, then the nearest "
+        "others; 'nearest': the first controlled vehicle and the vehicles nearest to it")
+    ego: int = _spec(0, lo=0, hi=15, doc="index of the ego among the CAVs")
+
+
+@dataclass(frozen=True)
+class CameraMount:
+    """One camera: its name and pose on the vehicle (vehicle frame, metres and degrees)."""
+
+    name: str = _spec("front")
+    x: float = _spec(0.0, lo=-10, hi=10)
+    y: float = _spec(0.0, lo=-10, hi=10)
+    z: float = _spec(1.7, lo=0.1, hi=10)
+    yaw_deg: float = _spec(0.0, lo=-360, hi=360, doc="counter-clockwise from forward")
+    pitch_deg: float = _spec(0.0, lo=-89, hi=89, doc="positive looks down")
+
+
+def _opv2v_like_rig() -> tuple[CameraMount, ...]:
+    # OPV2V's order: front, right-rear, left-rear, back; 100 degrees each covers 360.
+    return (
+        CameraMount("front", 1.0, 0.0, 1.7, 0.0, 3.0),
+        CameraMount("right", 0.0, -0.9, 1.7, -100.0, 3.0),
+        CameraMount("left", 0.0, 0.9, 1.7, 100.0, 3.0),
+        CameraMount("back", -1.0, 0.0, 1.7, 180.0, 3.0),
+    )
+
+
+@dataclass(frozen=True)
+class CameraSection:
+    """The camera rig every CAV carries."""
+
+    width: int = _spec(128, lo=16, hi=4096, doc="image width in pixels")
+    height: int = _spec(96, lo=16, hi=4096, doc="image height in pixels")
+    fov_deg: float = _spec(100.0, lo=10, hi=170, doc="horizontal field of view")
+    max_distance: float = _spec(80.0, lo=5, hi=1000, doc="metres; farther ground fades to haze")
+    mounts: tuple[CameraMount, ...] = _spec(factory=_opv2v_like_rig)
+
+
+@dataclass(frozen=True)
+class BevSection:
+    """The BEV grid, centred on each vehicle, forward up."""
+
+    cells: int = _spec(128, lo=8, hi=2048, doc="cells per side (OPV2V: 256)")
+    resolution: float = _spec(0.5, lo=0.01, hi=10, lo_open=True, doc="metres per cell (OPV2V: 0.390625)")
+
+
+@dataclass(frozen=True)
+class Occluder:
+    """A static box (a building) standing on the ground, world frame (x, y up-left), metres."""
+
+    x: float = _spec(0.0, lo=-1e5, hi=1e5)
+    y: float = _spec(0.0, lo=-1e5, hi=1e5)
+    length: float = _spec(10.0, lo=0.1, hi=1000)
+    width: float = _spec(10.0, lo=0.1, hi=1000)
+    height: float = _spec(10.0, lo=0.1, hi=500)
+    yaw_deg: float = _spec(0.0, lo=-360, hi=360)
+
+
+@dataclass(frozen=True)
+class AppearanceSection:
+    """Lighting and weather; each episode draws one lighting and whether it rains."""
+
+    lighting: tuple[Lighting, ...] = _spec(factory=lambda: ("day",))
+    rain_probability: float = _spec(0.0, lo=0, hi=1)
+
+
+@dataclass(frozen=True)
+class PoseNoise:
+    """Gaussian noise on the pose a sender attaches to its message."""
+
+    enabled: bool = _spec(False)
+    sigma_xy_m: float = _spec(0.2, lo=0, hi=10)
+    sigma_yaw_deg: float = _spec(0.2, lo=0, hi=45)
+
+
+@dataclass(frozen=True)
+class CommSection:
+    """Links between CAVs; every list is swept in one simulation pass."""
+
+    range_m: float = _spec(70.0, lo=0, hi=10000, lo_open=True)
+    bandwidth_mbps: tuple[float | None, ...] = _spec(
+        factory=lambda: (0.1, 0.5, 1.0, 3.0, 6.0, 27.0, None), doc="null means unlimited")
+    latency_ms: tuple[float, ...] = _spec(factory=lambda: (0.0, 100.0))
+    jitter_ms: float = _spec(10.0, lo=0, hi=10000)
+    loss: tuple[float, ...] = _spec(factory=lambda: (0.0, 0.2))
+    burst_length: float = _spec(1.0, lo=1, hi=1000, doc="mean loss burst length in messages (1: independent)")
+    pose_noise: PoseNoise = _spec(factory=PoseNoise)
+
+
+@dataclass(frozen=True)
+class FusionSection:
+    """Fusion strategies evaluated at the ego."""
+
+    strategies: tuple[FusionName, ...] = _spec(
+        factory=lambda: ("ego_only", "mean", "max", "baf", "attention"))
+
+
+@dataclass(frozen=True)
+class ModelSection:
+    """Which trained TVB checkpoint the vehicles run; relative paths are from the scenario file."""
+
+    checkpoint: Path | None = _spec(None, doc="a file that must exist")
+    samples: int = _spec(30, lo=1, hi=1000, doc="BEV candidates per frame")
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole scenario file."""
+
+    name: str = _spec("scenario")
+    seed: int = _spec(0, lo=0, hi=2**31 - 1)
+    frame_rate: int = _spec(10, lo=1, hi=100, doc="simulated frames per second")
+    episode_seconds: float = _spec(40.0, lo=1, hi=3600, doc="traffic resets after this long")
+    env: EnvSection = _spec(factory=EnvSection)
+    cavs: CavSection = _spec(factory=CavSection)
+    cameras: CameraSection = _spec(factory=CameraSection)
+    bev: BevSection = _spec(factory=BevSection)
+    occluders: tuple[Occluder, ...] = _spec(factory=tuple)
+    appearance: AppearanceSection = _spec(factory=AppearanceSection)
+    comm: CommSection = _spec(factory=CommSection)
+    fusion: FusionSection = _spec(factory=FusionSection)
+    model: ModelSection = _spec(factory=ModelSection)
+    source: Path | None = _spec(None, doc="the file this scenario was read from (set by the loader)")
+
+
+# --- validation ------------------------------------------------------------------------------
+
+def _type_name(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if tp is type(None):
+        return "null"
+    if origin is Literal:
+        return "one of " + ", ".join(repr(a) for a in typing.get_args(tp))
+    if origin in (typing.Union, types.UnionType):
+        return " or ".join(_type_name(a) for a in typing.get_args(tp))
+    if origin is tuple:
+        return f"a list of {_type_name(typing.get_args(tp)[0])}"
+    if origin is dict:
+        return "a mapping"
+    if dataclasses.is_dataclass(tp):
+        return f"a mapping ({tp.__name__})"
+    return {int: "an integer", float: "a number", str: "a string", bool: "true or false",
+            Path: "a file path"}.get(tp, str(tp))
+
+
+def _convert(value: Any, tp: Any, where: str, base: Path | None) -> Any:
+    """Convert a YAML value to the annotated type, or raise ScenarioError naming `where`."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, where, base)
+            except ScenarioError as exc:
+                errors.append(exc)
+        raise errors[0] if len(errors) == 1 else ScenarioError(
+            f"{where}: expected {_type_name(tp)}, got {value!r}")
+    if origin is Literal:
+        if value not in typing.get_args(tp):
+            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+        item = typing.get_args(tp)[0]
+        return tuple(_convert(v, item, f"{where}[{i}]", base) for i, v in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ScenarioError(f"{where}: expected a mapping, got {value!r}")
+        return dict(value)
+    if dataclasses.is_dataclass(tp):
+        return _build(tp, value, where, base)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+            raise ScenarioError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{where}: expected a string, got {value!r}")
+        return value
+    if tp is Path:
+        if not isinstance(value, str):
+            raise ScenarioError(f"{where}: expected a file path, got {value!r}")
+        path = Path(value)
+        if not path.is_absolute() and base is not None:
+            path = base / path
+        if not path.is_file():
+            raise ScenarioError(f"{where}: file not found: {path}")
+        return path
+    raise TypeError(f"unsupported schema type {tp!r}")  # a bug in the schema, not user input
+
+
+def _check_range(value: Any, meta: dict, where: str) -> None:
+    values = value if isinstance(value, tuple) else (value,)
+    lo, hi = meta.get("lo"), meta.get("hi")
+    for v in values:
+        if not isinstance(v, (int, float)) or isinstance(v, bool):
+            continue
+        below = lo is not None and (v <= lo if meta.get("lo_open") else v < lo)
+        if below or (hi is not None and v > hi):
+            left = "(" if meta.get("lo_open") else "["
+            raise ScenarioError(f"{where}: expected a value in {left}{lo}, {hi}], got {v!r}")
+
+
+def _build(cls: type, data: Any, where: str, base: Path | None) -> Any:
+    """Build dataclass `cls` from a YAML mapping, checking keys, types and ranges."""
+    if data is None:
+        data = {}
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{where or 'top level'}: expected a mapping ({cls.__name__}), got {data!r}")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
+    unknown = [k for k in data if k not in fields]
+    if unknown:
+        prefix = f"{where}." if where else ""
+        raise ScenarioError(f"{prefix}{unknown[0]}: unknown key; expected one of "
+                            + ", ".join(sorted(fields)))
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{where}.{name}" if where else name
+        converted = _convert(value, hints[name], key, base)
+        _check_range(converted, fields[name].metadata, key)
+        kwargs[name] = converted
+    return cls(**kwargs)
+
+
+def _cross_checks(scn: Scenario) -> None:
+    if scn.cavs.ego >= scn.cavs.count:
+        raise ScenarioError(f"cavs.ego: expected an index below cavs.count ({scn.cavs.count}), "
+                            f"got {scn.cavs.ego}")
+    names = [m.name for m in scn.cameras.mounts]
+    if not names:
+        raise ScenarioError("cameras.mounts: expected at least one camera")
+    if len(set(names)) != len(names):
+        raise ScenarioError(f"cameras.mounts: camera names must be unique, got {names}")
+    if not scn.appearance.lighting:
+        raise ScenarioError("appearance.lighting: expected at least one of 'day', 'dusk', 'night'")
+    if not scn.fusion.strategies:
+        raise ScenarioError("fusion.strategies: expected at least one strategy")
+    for key in ("duration", "simulation_frequency", "policy_frequency", "action", "observation"):
+        if key in scn.env.config:
+            raise ScenarioError(f"env.config.{key}: set by coperc (from frame_rate and "
+                                f"episode_seconds); remove it")
+
+
+def parse_scenario(data: Any, source: Path | None = None) -> Scenario:
+    """Validate an already-parsed YAML document into a Scenario."""
+    base = source.parent if source is not None else None
+    try:
+        scn = _build(Scenario, data, "", base)
+        _cross_checks(scn)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}" if source is not None else str(exc)) from None
+    return dataclasses.replace(scn, source=source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a scenario file; every problem is a ScenarioError naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ScenarioError(f"{path}: scenario file not found")
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ScenarioError(f"{path}: malformed YAML{at}: {problem}") from None
+    except UnicodeDecodeError:
+        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
+    if data is None:
+        raise ScenarioError(f"{path}: the file is empty")
+    return parse_scenario(data, path)
