@@ -96,7 +96,7 @@ class BevSection:
     """The BEV grid, centred on each vehicle, forward up."""
 
     cells: int = _spec(128, lo=8, hi=2048, doc="cells per side (OPV2V: 256)")
-    resolution: float = _spec(0.5, lo=0.01, hi=10, lo_open=True, doc="metres per cell (OPV2V: 0.390625)")
+    resolution: float = _spec(0.5, lo=0, hi=10, lo_open=True, doc="metres per cell (OPV2V: 0.390625)")
 
 
 @dataclass(frozen=True)

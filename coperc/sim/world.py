@@ -10,6 +10,7 @@ with the next seed and carries on; coperc's vehicle ids keep counting, so they s
 from __future__ import annotations
 
 import os
+import warnings
 from dataclasses import dataclass
 from typing import Iterator
 
@@ -113,7 +114,9 @@ class World:
                     "action_config": {"type": "DiscreteMetaAction", "lateral": False}},
             observation={"type": "Kinematics"},
         )
-        self._env = gym.make(scenario.env.id, render_mode=None, config=config)
+        with warnings.catch_warnings():  # "intersection-v1 is out of date": v1 is the one we want
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self._env = gym.make(scenario.env.id, render_mode=None, config=config)
         self._rng = np.random.default_rng(scenario.seed)
         self._next_id = 0
         self._episode = -1
@@ -124,6 +127,11 @@ class World:
         self._reset_traffic()
 
     # --- public ---------------------------------------------------------------------------
+
+    @property
+    def env(self):
+        """The underlying highway-env environment (for inspection; the world steps it)."""
+        return self._env.unwrapped
 
     @property
     def road(self) -> RoadGeometry:

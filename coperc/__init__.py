@@ -1,0 +1,1 @@
+"""coperc: V2V collaborative perception simulator (see README.md)."""

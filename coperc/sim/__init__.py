@@ -1,0 +1,1 @@
+"""The simulated world: traffic, cameras, BEV ground truth."""
