@@ -1,0 +1,114 @@
+"""Segmentation metrics: IoU the OPV2V way and the CVT way, calibration, candidate diversity.
+
+All functions take numpy arrays of probabilities in [0, 1] and binary targets, classes first:
+(C, H, W) for one frame. OPV2V (CoBEVT's inference_camera.py) computes IoU per frame over the
+whole map and averages over frames; CVT sums true/false positives over the whole split first.
+Both are kept, because they differ a lot for rare classes (a frame with no vehicle in view
+scores 0 or is undefined per frame, but adds nothing to the accumulated counts).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+THRESHOLD = 0.5
+
+
+def confusion(prob: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD,
+              mask: np.ndarray | None = None) -> np.ndarray:
+    """(C, 3) counts of true positives, false positives, false negatives per class.
+
+    `mask` (H, W), when given, restricts the count to cells where it is true.
+    """
+    pred = np.asarray(prob) >= threshold
+    tgt = np.asarray(target) > 0.5
+    if mask is not None:
+        keep = np.asarray(mask, dtype=bool)[None]
+        pred, tgt = pred & keep, tgt & keep
+    axes = tuple(range(1, pred.ndim))
+    tp = np.sum(pred & tgt, axis=axes)
+    fp = np.sum(pred & ~tgt, axis=axes)
+    fn = np.sum(~pred & tgt, axis=axes)
+    return np.stack([tp, fp, fn], axis=-1).astype(np.int64)
+
+
+def iou_from_counts(counts: np.ndarray) -> np.ndarray:
+    """IoU per class from (C, 3) counts; a class with no positive anywhere scores NaN."""
+    tp, fp, fn = counts[..., 0], counts[..., 1], counts[..., 2]
+    union = tp + fp + fn
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(union > 0, tp / np.maximum(union, 1), np.nan)
+
+
+@dataclass
+class IoUAccumulator:
+    """Collects per-frame IoU (OPV2V style) and summed counts (CVT style) for C classes."""
+
+    classes: int
+    threshold: float = THRESHOLD
+    per_frame: list[np.ndarray] = field(default_factory=list)
+    counts: np.ndarray | None = None
+
+    def add(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> None:
+        """Add one frame: (C, H, W) probabilities and targets."""
+        c = confusion(prob, target, self.threshold, mask)
+        self.counts = c if self.counts is None else self.counts + c
+        # A frame where a class is neither present nor predicted has an empty union (0/0):
+        # it is NaN here and left out of the per-frame mean rather than counted as 0 or 1.
+        self.per_frame.append(iou_from_counts(c))
+
+    def opv2v(self) -> np.ndarray:
+        """Per-class IoU computed per frame, averaged over the frames where it is defined."""
+        if not self.per_frame:
+            return np.full(self.classes, np.nan)
+        stack = np.stack(self.per_frame)
+        with np.errstate(invalid="ignore"):
+            return np.array([np.nanmean(col) if np.isfinite(col).any() else np.nan for col in stack.T])
+
+    def cvt(self) -> np.ndarray:
+        """Per-class IoU from true/false positives summed over all frames."""
+        if self.counts is None:
+            return np.full(self.classes, np.nan)
+        return iou_from_counts(self.counts)
+
+
+def expected_calibration_error(prob: np.ndarray, target: np.ndarray, bins: int = 10) -> float:
+    """ECE of per-cell binary probabilities: the bin-weighted |confidence - accuracy| gap.
+
+    Each cell and class is one binary prediction with confidence p of being positive.
+    """
+    p = np.asarray(prob, dtype=np.float64).ravel()
+    y = (np.asarray(target) > 0.5).ravel()
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
+    total = 0.0
+    for b in range(bins):
+        sel = which == b
+        if sel.any():
+            total += sel.sum() * abs(p[sel].mean() - y[sel].mean())
+    return float(total / max(p.size, 1))
+
+
+def _distance(a: np.ndarray, b: np.ndarray) -> float:
+    """1 - IoU of two binary maps (all classes pooled); two empty maps are identical."""
+    inter = np.logical_and(a, b).sum()
+    union = np.logical_or(a, b).sum()
+    return 0.0 if union == 0 else 1.0 - inter / union
+
+
+def generalised_energy_distance(samples: np.ndarray, targets: np.ndarray) -> float:
+    """GED^2 = 2 E[d(S, Y)] - E[d(S, S')] - E[d(Y, Y')] with d = 1 - IoU.
+
+    samples: (N, C, H, W) binary candidate maps; targets: (M, C, H, W) binary ground truths
+    (M = 1 for one annotation). Expectations run over all pairs, S' != S and Y' != Y.
+    """
+    s = np.asarray(samples) > 0.5
+    y = np.asarray(targets) > 0.5
+    cross = np.mean([_distance(a, b) for a in s for b in y])
+    within_s = np.mean([_distance(s[i], s[j]) for i in range(len(s)) for j in range(len(s)) if i != j]) \
+        if len(s) > 1 else 0.0
+    within_y = np.mean([_distance(y[i], y[j]) for i in range(len(y)) for j in range(len(y)) if i != j]) \
+        if len(y) > 1 else 0.0
+    return float(2.0 * cross - within_s - within_y)
