@@ -1,0 +1,174 @@
+"""Link budget: fit one message per frame into what the link carries.
+
+A link of B Mbps at F frames per second carries B * 1e6 / 8 / F bytes per frame, and those are
+bytes on the wire: the 96-byte header counts. `choose_representation` picks the most faithful
+representation that fits:
+
+1. dense codecs, in the order given (most faithful first); the first that fits wins;
+2. for `candidates` only, fewer candidates: the largest n < N for which a dense codec fits
+   (the first n are kept, so order candidates by importance beforehand), with the most
+   faithful codec that fits at that n; failing that, one candidate goes on to step 3;
+3. sparse codecs: for each, the lowest threshold that fits (the most cells); the one sending
+   the most cells wins, ties to the earlier one, because a dropped cell loses its whole value
+   while coarser quantisation of a kept one loses at most a few percent of its range;
+4. otherwise nothing is sent.
+
+Every size is that of the actual encoded body, so the chosen message never exceeds the budget.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from coperc.comm.codecs import CodecSpec, ValueCodec, encode, encode_within
+from coperc.comm.wire import HEADER_SIZE, PayloadKind, check_shape
+
+_V = ValueCodec
+DEFAULT_LADDER: tuple[CodecSpec, ...] = (
+    CodecSpec(_V.FLOAT32), CodecSpec(_V.FLOAT32, deflate=True),
+    CodecSpec(_V.FLOAT16), CodecSpec(_V.FLOAT16, deflate=True),
+    CodecSpec(_V.UINT8_CH), CodecSpec(_V.UINT8_CH, deflate=True),
+    CodecSpec(_V.UINT4_CH), CodecSpec(_V.UINT4_CH, deflate=True),
+    CodecSpec(_V.FLOAT16, sparse=True, deflate=True),
+    CodecSpec(_V.UINT8_CH, sparse=True, deflate=True),
+    CodecSpec(_V.UINT4_CH, sparse=True, deflate=True),
+)
+"""Most faithful first; per-tensor quantisation is left out since per-map scales cost 8 bytes
+a map and never do worse."""
+
+
+def bytes_per_frame(bandwidth_mbps: float | None, frame_rate: float) -> int | None:
+    """Wire bytes one frame may carry on a link (None: unlimited)."""
+    if frame_rate <= 0:
+        raise ValueError(f"frame rate {frame_rate} must be positive")
+    if bandwidth_mbps is None:
+        return None
+    if bandwidth_mbps <= 0:
+        raise ValueError(f"bandwidth {bandwidth_mbps} Mbps must be positive (None for unlimited)")
+    return int(bandwidth_mbps * 1e6 / 8 / frame_rate)
+
+
+@dataclass(frozen=True, eq=False)
+class Decision:
+    """What to send: `codec` None means nothing fits and nothing is sent.
+
+    `shape` is that of the array sent (fewer candidates than given, possibly), `threshold` the
+    sparse threshold (cells whose score exceeds it were sent; None for dense codecs), `cells`
+    the number of H x W cells sent and `wire_bytes` the message size, header included.
+    """
+
+    codec: CodecSpec | None
+    shape: tuple[int, ...]
+    body: bytes
+    threshold: float | None
+    cells: int
+    wire_bytes: int
+    reason: str
+
+    @property
+    def sent(self) -> bool:
+        """Whether a message is sent at all."""
+        return self.codec is not None
+
+
+def _first_dense(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None
+                 ) -> tuple[CodecSpec, bytes] | None:
+    for spec in ladder:
+        body = encode_within(x, spec, body_budget)
+        if body is not None:
+            return spec, body
+    return None
+
+
+def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None,
+                 score: np.ndarray, fill: float) -> tuple[CodecSpec, float, int, bytes] | None:
+    """The sparse codec and threshold sending the most cells within the budget."""
+    levels = np.unique(score)[::-1]  # distinct scores, highest first
+    flat = score.reshape(-1)
+
+    def threshold(j: int) -> float:
+        # The j highest distinct scores are sent; -inf sends every cell.
+        return float(levels[j]) if j < levels.size else -math.inf
+
+    best = None
+    for spec in ladder:
+        if body_budget is None:
+            found = levels.size, encode(x, spec, threshold=-math.inf, score=score, fill=fill)
+        else:
+            body = encode_within(x, spec, body_budget, threshold=threshold(1), score=score, fill=fill)
+            if body is None:
+                continue
+            # Binary search on the number of distinct scores sent; only sizes actually
+            # measured are accepted, so the result fits even where deflate is not monotone.
+            lo, hi, found = 1, levels.size, (1, body)
+            while lo < hi:
+                mid = (lo + hi + 1) // 2
+                body = encode_within(x, spec, body_budget, threshold=threshold(mid), score=score, fill=fill)
+                if body is None:
+                    hi = mid - 1
+                else:
+                    lo, found = mid, (mid, body)
+        t = threshold(found[0])
+        cells = int(np.count_nonzero(flat > t))
+        if best is None or cells > best[2]:
+            best = spec, t, cells, found[1]
+    return best
+
+
+def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: int | None,
+                          ladder: Sequence[CodecSpec] = DEFAULT_LADDER, *,
+                          score: np.ndarray | None = None, fill: float = 0.0) -> Decision:
+    """Pick the most faithful representation of `array` whose message fits `budget_bytes`.
+
+    `ladder` lists codecs most faithful first (dense and sparse may be mixed; see the
+    module doc for how they are weighed). `score` is the (H, W) map sparse codecs select cells
+    by (default: the max over the other axes of what is sent); `fill` is what unsent cells
+    decode to. `budget_bytes` None means unlimited: the first dense codec is used.
+    """
+    x = np.ascontiguousarray(array, dtype=np.float32)
+    shape = check_shape(PayloadKind(kind), x.shape)
+    body_budget = None if budget_bytes is None else budget_bytes - HEADER_SIZE
+    cells = shape[-2] * shape[-1]
+    of = "unlimited" if budget_bytes is None else str(budget_bytes)
+    if body_budget is not None and body_budget < 0:
+        return Decision(None, (), b"", None, 0, 0,
+                        f"nothing sent: a budget of {budget_bytes} bytes is below the "
+                        f"{HEADER_SIZE}-byte header")
+    dense = [c for c in ladder if not c.sparse]
+    sparse = [c for c in ladder if c.sparse]
+
+    def dense_decision(arr: np.ndarray, hit: tuple[CodecSpec, bytes], note: str) -> Decision:
+        spec, body = hit
+        return Decision(spec, arr.shape, body, None, cells, HEADER_SIZE + len(body),
+                        f"{spec}{note}: {HEADER_SIZE + len(body)} bytes of {of}")
+
+    hit = _first_dense(x, dense, body_budget)
+    if hit is not None:
+        return dense_decision(x, hit, "")
+    if kind == PayloadKind.CANDIDATES and shape[0] > 1:
+        # Fitting is monotone in n (exactly without deflate, nearly with it): binary search for
+        # the largest n; every n accepted was measured, so it fits.
+        lo, hi, found = 0, shape[0] - 1, None
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            hit = _first_dense(x[:mid], dense, body_budget)
+            if hit is None:
+                hi = mid - 1
+            else:
+                lo, found = mid, hit
+        if found is not None:
+            return dense_decision(x[:lo], found, f" on {lo} of {shape[0]} candidates")
+        x = x[:1]
+    if sparse:
+        sel = score if score is not None else x.reshape(-1, cells).max(axis=0).reshape(shape[-2:])
+        pick = _best_sparse(x, sparse, body_budget, np.asarray(sel, dtype=np.float32), fill)
+        if pick is not None:
+            spec, t, sent, body = pick
+            return Decision(spec, x.shape, body, t, sent, HEADER_SIZE + len(body),
+                            f"{spec}: {sent} of {cells} cells with score > {t:.4g}, "
+                            f"{HEADER_SIZE + len(body)} bytes of {of}")
+    return Decision(None, (), b"", None, 0, 0, f"nothing sent: no representation fits {budget_bytes} bytes")
