@@ -1,0 +1,1 @@
+"""Datasets on disk: the OPV2V camera-track layout (writer and loader) and CARLA conversions."""
