@@ -1,0 +1,33 @@
+"""CPU inference latency and parameter counts of TVB (K x N) against the CVT baseline.
+
+    python benchmarks/bench_model.py [--repeats R] [--threads T] [--json FILE]
+
+Eval mode, torch.inference_mode, batch 1, default 'tvb' and 'cvt' presets (4 cameras of 96x128,
+BEV 128x128). Reports TVB(K=4, N=30) / CVT (target <= 1.25), N=30 / N=1 (<= 1.15) and
+K=6 / K=0 (<= 1.05). The flow does not run at inference, so K changes parameters only.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from coperc.bench import bench_model, format_table
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--repeats", type=int, default=15)
+    parser.add_argument("--warmup", type=int, default=3)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    result = bench_model(repeats=args.repeats, warmup=args.warmup, threads=args.threads)
+    print(format_table(result))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

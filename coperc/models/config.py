@@ -1,0 +1,165 @@
+"""ModelConfig: every knob of the TVB model and the CVT baseline, in one frozen dataclass.
+
+The dataclass defaults are the CPU-sized TVB (4 cameras of 96x128, BEV 128x128 at 0.5 m,
+about 1 M parameters). `PRESETS` names the configurations the rest of coperc picks from,
+among them the paper-sized OPV2V ones (ResNet-34 layout, 256x256 at 0.390625 m, 512x512
+images). Every ablation of the paper is a field here, not a code path: no L_r is `l1=0`, no KL
+is `l2=l3=0`, no flow is `flow_steps=0`, BAF vs plain mean is `use_baf`, N is `samples`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from coperc.geometry import BevGrid
+
+NUM_CLASSES = 3  # channel order: 0 vehicle, 1 drivable area, 2 lane
+
+
+def _is_power_of_two(n: int) -> bool:
+    return n >= 1 and (n & (n - 1)) == 0
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Architecture, sampling and loss settings shared by TVB and the CVT baseline."""
+
+    # --- BEV grid (must match the dataset's targets) -------------------------------------
+    bev_height: int = 128          # grid rows (forward axis), OPV2V: 256
+    bev_width: int = 128           # grid columns (lateral axis), OPV2V: 256
+    bev_resolution: float = 0.5    # metres per cell, OPV2V: 0.390625
+
+    # --- image backbone: a basic-block ResNet, features at strides 8/16/32 ---------------
+    backbone_widths: tuple[int, int, int, int] = (16, 32, 64, 128)  # stages at strides 4, 8, 16, 32
+    backbone_blocks: tuple[int, int, int, int] = (1, 1, 1, 1)       # (3, 4, 6, 3) is ResNet-34's layout
+
+    # --- cross-view encoder ---------------------------------------------------------------
+    embed_dim: int = 64            # BEV feature channels C (paper: 128)
+    heads: int = 4                 # attention heads; embed_dim / heads channels each
+    mlp_ratio: int = 2             # hidden width of the attention MLP, in multiples of embed_dim
+    attend_strides: tuple[int, ...] = (8, 16, 32)  # backbone scales the BEV query attends to, in order
+    query_stride: int = 4          # BEV grid cells per query cell (power of two). TVB uses a finer
+                                   # query than CVT: paper 128x128 query for a 256 grid (2) vs CVT's 1/8.
+    attention_chunk: int = 4096    # queries per attention chunk: bounds the (chunk x cameras x keys)
+                                   # logits in memory at OPV2V sizes; larger than the query = one pass
+
+    # --- decoder: bilinear x2 up-blocks from the query resolution to the BEV grid ---------
+    decoder_channels: tuple[int, ...] = (32, 16)  # one entry per x2 step: log2(query_stride) entries
+
+    # --- CFLOW: prior p(z|x), posterior q(z|x,c), planar flow, latent-injection head -------
+    latent_channels: tuple[int, ...] = (32, 48, 64, 64)  # m = len(...) residual blocks per latent net
+                                   # (paper m=4); block k > 0 halves the resolution, and the decoder
+                                   # climbs back up through them with skip connections
+    latent_dim: int = 6            # z dimension (paper: 6)
+    flow_steps: int = 4            # K planar steps on the posterior sample, 0..8 (paper: 4; 0 = no flow)
+    head_channels: int = 16        # width of the per-sample 1x1 head ("fcomb")
+    head_layers: int = 1           # hidden 1x1 conv layers after the latent injection, before the logits
+
+    # --- sampling and fusion --------------------------------------------------------------
+    samples: int = 30              # N candidates at inference (paper: 30)
+    train_samples: int = 4         # N candidates fused by BAF during training (cheap: head only)
+    use_baf: bool = True           # False: the fused map is the plain mean of candidate probabilities
+    baf_hidden: int = 16           # hidden width of BAF's per-candidate scoring MLP
+    baf_kernel: int = 3            # kernel of BAF's spatial-attention conv and of its final conv
+
+    # --- losses (see losses.py) ------------------------------------------------------------
+    l1: float = 1.0                # L_r: reconstruction of the target from the posterior sample
+    l2: float = 1.0                # L_KL: log q0(z0) - log p(zK|x) (analytic KL when flow_steps = 0)
+    l3: float = 1.0                # L_J: -sum_k log|det J_k| of the flow; l2 == l3 makes l2*L_KL + l3*L_J
+                                   # the exact single-sample KL(q||p) estimate
+    iou_weight: float = 1.0        # soft IoU loss on the fused map (paper Eq. 14)
+    fused_weight: float = 1.0      # focal/weighted BCE on the fused map (CVT: on its only output)
+    pos_weight: tuple[float, float, float] = (4.0, 1.0, 4.0)  # BCE weight on positives per class:
+                                   # vehicles and lanes cover few cells
+    focal_gamma: float = 2.0       # focal exponent; 0 gives plain per-class weighted BCE
+    use_visibility: bool = False   # True: cells with visibility 0 do not count in the segmentation losses
+    kl_warmup_steps: int = 0       # linear ramp of the KL and L_J weights from 0 over this many steps
+    free_nats: float = 0.0         # the KL part of the loss has no gradient while the batch's KL
+                                   # estimate is below this many nats (free bits on the whole latent)
+
+    def __post_init__(self) -> None:
+        def bad(field: str, why: str) -> ValueError:
+            return ValueError(f"ModelConfig.{field}: {why} (got {getattr(self, field)!r})")
+
+        for name in ("bev_height", "bev_width", "embed_dim", "heads", "mlp_ratio", "latent_dim",
+                     "head_channels", "samples", "train_samples", "baf_hidden", "attention_chunk"):
+            if getattr(self, name) < 1:
+                raise bad(name, "must be >= 1")
+        if self.bev_resolution <= 0:
+            raise bad("bev_resolution", "must be > 0")
+        if self.embed_dim % self.heads:
+            raise bad("embed_dim", f"must be divisible by heads={self.heads}")
+        if not _is_power_of_two(self.query_stride) or self.query_stride < 2:
+            raise bad("query_stride", "must be a power of two >= 2")
+        if self.bev_height % self.query_stride or self.bev_width % self.query_stride:
+            raise bad("query_stride", f"must divide the grid {self.bev_height}x{self.bev_width}")
+        if len(self.decoder_channels) != int(math.log2(self.query_stride)):
+            raise bad("decoder_channels", f"needs log2(query_stride)={int(math.log2(self.query_stride))} entries")
+        if not self.attend_strides or any(s not in (8, 16, 32) for s in self.attend_strides):
+            raise bad("attend_strides", "entries must be among the backbone strides 8, 16, 32")
+        if len(self.backbone_widths) != 4 or len(self.backbone_blocks) != 4 or min(self.backbone_blocks) < 1:
+            raise bad("backbone_blocks", "backbone_widths and backbone_blocks need 4 entries, blocks >= 1")
+        if not self.latent_channels:
+            raise bad("latent_channels", "needs at least one residual block")
+        down = 2 ** (len(self.latent_channels) - 1)
+        if (self.bev_height // self.query_stride) % down or (self.bev_width // self.query_stride) % down:
+            raise bad("latent_channels", f"{len(self.latent_channels)} blocks halve the query grid "
+                      f"{len(self.latent_channels) - 1} times; it must stay whole")
+        if not 0 <= self.flow_steps <= 8:
+            raise bad("flow_steps", "must be in 0..8")
+        if self.head_layers < 0:
+            raise bad("head_layers", "must be >= 0")
+        if self.baf_kernel < 1 or self.baf_kernel % 2 == 0:
+            raise bad("baf_kernel", "must be odd")
+        if len(self.pos_weight) != NUM_CLASSES:
+            raise bad("pos_weight", f"needs {NUM_CLASSES} entries")
+        for name in ("l1", "l2", "l3", "iou_weight", "fused_weight", "focal_gamma", "free_nats",
+                     "kl_warmup_steps"):
+            if getattr(self, name) < 0:
+                raise bad(name, "must be >= 0")
+
+    # --- derived geometry -----------------------------------------------------------------
+    @property
+    def grid(self) -> BevGrid:
+        """The output BEV grid."""
+        return BevGrid(self.bev_height, self.bev_width, self.bev_resolution)
+
+    @property
+    def query_grid(self) -> BevGrid:
+        """The coarser grid of BEV queries, covering the same area as `grid`."""
+        s = self.query_stride
+        return BevGrid(self.bev_height // s, self.bev_width // s, self.bev_resolution * s)
+
+    # --- (de)serialisation for checkpoints --------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (tuples as lists) that torch.save stores and weights_only loading accepts."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of `to_dict`; unknown keys raise ValueError naming them, missing keys take defaults."""
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"ModelConfig: unknown keys {unknown}")
+        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+
+
+# Named configurations. "tvb"/"cvt" are the CPU defaults; the OPV2V ones follow the paper
+# (ResNet-34 layout, 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT).
+PRESETS: dict[str, ModelConfig] = {
+    "tvb": ModelConfig(),
+    "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16)),
+    "tvb-opv2v": ModelConfig(
+        bev_height=256, bev_width=256, bev_resolution=0.390625,
+        backbone_widths=(64, 128, 256, 512), backbone_blocks=(3, 4, 6, 3),
+        embed_dim=128, query_stride=2, attention_chunk=2048, decoder_channels=(64,),
+        latent_channels=(128, 128, 128, 128), head_channels=32, train_samples=8),
+    "cvt-opv2v": ModelConfig(
+        bev_height=256, bev_width=256, bev_resolution=0.390625,
+        backbone_widths=(64, 128, 256, 512), backbone_blocks=(3, 4, 6, 3),
+        embed_dim=128, query_stride=8, decoder_channels=(128, 64, 64)),
+}

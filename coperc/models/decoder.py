@@ -1,0 +1,54 @@
+"""BEV decoder: x2 up-blocks from a coarse BEV feature to the output grid, optionally with skips.
+
+CVT's block: bilinear x2, 3x3 conv, BN, ReLU, 1x1 conv, BN, plus a 1x1-projected residual of
+the upsampled input. TVB's decoder is a U-Net over the prior net: it starts at the prior's
+coarsest block and concatenates the prior's finer block outputs on the way up (skips), then
+continues without skips to the BEV grid; the CVT baseline uses the same blocks without skips.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+class UpBlock(nn.Module):
+    """Upsample x2, concatenate an optional skip feature, conv to `out_channels`."""
+
+    def __init__(self, in_channels: int, skip_channels: int, out_channels: int) -> None:
+        super().__init__()
+        cat = in_channels + skip_channels
+        self.conv = nn.Sequential(
+            nn.Conv2d(cat, out_channels, 3, 1, 1, bias=False), nn.BatchNorm2d(out_channels), nn.ReLU(inplace=True),
+            nn.Conv2d(out_channels, out_channels, 1, bias=False), nn.BatchNorm2d(out_channels))
+        self.shortcut = nn.Conv2d(cat, out_channels, 1, bias=False)
+
+    def forward(self, x: torch.Tensor, skip: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, Cin, h, w) [+ skip (B, Cskip, 2h, 2w)] -> (B, Cout, 2h, 2w)."""
+        x = F.interpolate(x, scale_factor=2.0, mode="bilinear", align_corners=False)
+        if skip is not None:
+            x = torch.cat([x, skip], dim=1)
+        return torch.relu(self.conv(x) + self.shortcut(x))
+
+
+class BevDecoder(nn.Module):
+    """A chain of UpBlocks; the first len(skip_channels) blocks take a skip feature each."""
+
+    def __init__(self, in_channels: int, skip_channels: Sequence[int], out_channels: Sequence[int]) -> None:
+        super().__init__()
+        skips = list(skip_channels) + [0] * (len(out_channels) - len(skip_channels))
+        blocks, prev = [], in_channels
+        for skip, width in zip(skips, out_channels):
+            blocks.append(UpBlock(prev, skip, width))
+            prev = width
+        self.blocks = nn.ModuleList(blocks)
+        self.out_channels = prev
+
+    def forward(self, x: torch.Tensor, skips: Sequence[torch.Tensor] = ()) -> torch.Tensor:
+        """x (B, Cin, h, w), skips coarse to fine -> (B, out_channels[-1], h * 2^blocks, w * 2^blocks)."""
+        for k, block in enumerate(self.blocks):
+            x = block(x, skips[k] if k < len(skips) else None)
+        return x

@@ -1,0 +1,97 @@
+"""TVB: cross-view encoder -> CFLOW (prior, posterior, flow, decoder, latent head) -> N candidates -> fusion.
+
+Per frame the encoder, the prior net, the decoder and the fusion run once; only the latent head
+runs per sample, batched over the N samples. In training (targets in the batch) the posterior
+net and the flow run once more on the posterior path, which reuses the same decoder features.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from coperc.models.baf import BevAttentionFusion, MeanFusion
+from coperc.models.cflow import ConditionalPlanarFlow, LatentEncoder, gaussian_sample
+from coperc.models.config import NUM_CLASSES, ModelConfig
+from coperc.models.decoder import BevDecoder
+from coperc.models.encoder import CrossViewEncoder
+from coperc.models.head import LatentHead
+from coperc.models.losses import tvb_losses
+
+
+def spread(probs: torch.Tensor) -> torch.Tensor:
+    """Per-cell, per-class standard deviation of the candidates' probabilities, (B, N, 3, H, W) -> (B, 3, H, W).
+
+    Written as sqrt(E[p^2] - E[p]^2) with a norm for E[p^2]: two reading passes, no temporaries
+    (torch.std over the sample axis is several times slower on CPU).
+    """
+    mean_sq = torch.linalg.vector_norm(probs, dim=1).square() / probs.shape[1]
+    return (mean_sq - probs.mean(dim=1).square()).clamp_min(0.0).sqrt()
+
+
+class TVB(nn.Module):
+    """The TVB model, composed from its parts (build it with `TVB.from_config`)."""
+
+    kind = "tvb"
+
+    def __init__(self, config: ModelConfig, encoder: CrossViewEncoder, prior: LatentEncoder,
+                 posterior: LatentEncoder, flow: ConditionalPlanarFlow, decoder: BevDecoder,
+                 head: LatentHead, fusion: nn.Module) -> None:
+        super().__init__()
+        self.config = config
+        self.encoder, self.prior, self.posterior, self.flow = encoder, prior, posterior, flow
+        self.decoder, self.head, self.fusion = decoder, head, fusion
+
+    @classmethod
+    def from_config(cls, cfg: ModelConfig) -> TVB:
+        """Build every part a ModelConfig describes."""
+        dim, chans = cfg.embed_dim, cfg.latent_channels
+        # the posterior sees c = target - 0.5 folded losslessly onto the query grid (pixel_unshuffle)
+        posterior_in = dim + NUM_CLASSES * cfg.query_stride ** 2
+        decoder = BevDecoder(chans[-1], chans[-2::-1], chans[-2::-1] + cfg.decoder_channels)
+        return cls(cfg,
+                   CrossViewEncoder.from_config(cfg),
+                   LatentEncoder(dim, chans, cfg.latent_dim),
+                   LatentEncoder(posterior_in, chans, cfg.latent_dim),
+                   ConditionalPlanarFlow(cfg.latent_dim, cfg.flow_steps, dim),
+                   decoder,
+                   LatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers),
+                   BevAttentionFusion(cfg.baf_hidden, cfg.baf_kernel) if cfg.use_baf else MeanFusion())
+
+    def forward(self, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
+                generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
+        """Sample N candidates from the prior and fuse them; with targets, also every loss term.
+
+        batch: "images" (B, Ncam, 3, H, W) in [0, 1], "intrinsics" (B, Ncam, 3, 3), "cam_to_ego"
+        (B, Ncam, 4, 4); optionally "bev" (B, 3, Hb, Wb) targets and "visibility" (B, Hb, Wb).
+        samples: N (default: `train_samples` in train mode, `samples` in eval mode).
+        step: training step, for KL annealing. generator: seeds the latent draws.
+        Returns "candidates" (B, N, 3, Hb, Wb) logits, "fused" (B, 3, Hb, Wb) logits, "uncertainty"
+        (B, 3, Hb, Wb) the std of the candidates' probabilities; with "bev" also "posterior"
+        (B, 1, 3, Hb, Wb) logits decoded from the posterior sample and "losses" (see losses.py).
+        """
+        cfg = self.config
+        n = samples or (cfg.train_samples if self.training else cfg.samples)
+        x = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
+        prior_features, mu_p, log_sigma_p = self.prior(x)
+        features = self.decoder(prior_features[-1], prior_features[-2::-1])
+        candidates = self.head(features, gaussian_sample(mu_p, log_sigma_p, n, generator))
+        probs = torch.sigmoid(candidates)
+        fused = self.fusion(probs)
+        out: dict[str, torch.Tensor | dict[str, torch.Tensor]] = {
+            "candidates": candidates, "fused": fused, "uncertainty": spread(probs)}
+        if "bev" not in batch:
+            return out
+
+        target = batch["bev"]
+        c = F.pixel_unshuffle(target - 0.5, cfg.query_stride)
+        _, mu_q, log_sigma_q = self.posterior(torch.cat([x, c], dim=1))
+        z0 = gaussian_sample(mu_q, log_sigma_q, 1, generator)
+        zk, log_det = self.flow(z0, x.mean(dim=(2, 3)))
+        out["posterior"] = self.head(features, zk)
+        out["losses"] = tvb_losses(
+            cfg, step, posterior_logits=out["posterior"], fused=fused, target=target,
+            mask=batch["visibility"] if cfg.use_visibility else None, z0=z0, zk=zk, log_det=log_det,
+            mu_q=mu_q, log_sigma_q=log_sigma_q, mu_p=mu_p, log_sigma_p=log_sigma_p)
+        return out

@@ -1,0 +1,335 @@
+"""TVB and the CVT baseline: planar-flow Jacobians, the KL estimator, ablation shapes, call counts,
+overfitting a tiny batch, and checkpoints. Small configs and 48x64 images keep the file fast on CPU."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import pytest
+import torch
+
+from coperc.config import load_scenario
+from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, load, save
+from coperc.models.cflow import (ConditionalPlanarFlow, gaussian_kl, gaussian_log_prob, gaussian_sample,
+                                 planar_reparameterise, planar_step)
+from coperc.models.losses import kl_terms
+from coperc.sim.camera import CameraRig
+
+torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIO = ROOT / "scenarios" / "intersection.yaml"
+IMAGE_HW = (48, 64)
+LOSS_KEYS = {"total", "recon", "kl", "jacobian", "fused_seg", "iou", "kl_estimate"}
+
+# a small TVB: BEV 32x32, query 8x8, latent nets halving it to 1x1, few channels everywhere
+SMALL = dataclasses.replace(
+    PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0,
+    backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2, decoder_channels=(8, 8),
+    latent_channels=(8, 8, 8, 8), head_channels=8, baf_hidden=8, samples=5, train_samples=3)
+SMALL_CVT = dataclasses.replace(SMALL, query_stride=8, decoder_channels=(8, 8, 8), latent_channels=(8, 8, 8))
+
+
+def make_batch(batch: int = 2, seed: int = 0, targets: bool = True) -> dict[str, torch.Tensor]:
+    """Random images with the scenario's camera rig, K rescaled to IMAGE_HW."""
+    cams = load_scenario(SCENARIO).cameras
+    rig = CameraRig.from_config(cams)
+    k = torch.tensor(rig.K, dtype=torch.float32)
+    k[:, 0] *= IMAGE_HW[1] / cams.width
+    k[:, 1] *= IMAGE_HW[0] / cams.height
+    g = torch.Generator().manual_seed(seed)
+    n = rig.count
+    out = {"images": torch.rand(batch, n, 3, *IMAGE_HW, generator=g),
+           "intrinsics": k[None].expand(batch, -1, -1, -1).clone(),
+           "cam_to_ego": torch.tensor(rig.cam_to_vehicle, dtype=torch.float32)[None].expand(batch, -1, -1, -1).clone()}
+    if targets:
+        out["bev"] = (torch.rand(batch, 3, 32, 32, generator=g) > 0.7).float()
+        out["visibility"] = (torch.rand(batch, 32, 32, generator=g) > 0.2).float()
+    return out
+
+
+# --- planar flow ------------------------------------------------------------------------------
+
+def _step_params(d: int, wu: float | None, g: torch.Generator) -> tuple[torch.Tensor, ...]:
+    """Random u, w (1, D), b (1, 1) in float64; with `wu`, u is set so that w.u equals it exactly."""
+    w = torch.randn(1, d, generator=g, dtype=torch.float64) * 2.0
+    u = torch.randn(1, d, generator=g, dtype=torch.float64) * 2.0
+    if wu is not None:  # remove u's component along w, then add wu along w
+        u = u - (u * w).sum() / (w * w).sum() * w + wu * w / (w * w).sum()
+    b = torch.randn(1, 1, generator=g, dtype=torch.float64)
+    return u, w, b
+
+
+ADVERSARIAL_WU = [None, None, None, 0.0, -0.999, -1.0, -1.5, -5.0, -20.0, -50.0, 30.0]
+
+
+@pytest.mark.parametrize("wu", ADVERSARIAL_WU)
+@pytest.mark.parametrize("d", [1, 2, 6])
+def test_planar_step_log_det_matches_autograd_jacobian(d, wu):
+    g = torch.Generator().manual_seed(1000 * d + (0 if wu is None else int(abs(wu) * 7) + 1))
+    for _ in range(3):
+        u, w, b = _step_params(d, wu, g)
+        z = torch.randn(1, 1, d, generator=g, dtype=torch.float64)
+        jac = torch.autograd.functional.jacobian(lambda v: planar_step(v.view(1, 1, d), u, w, b)[0].view(d), z.view(d))
+        sign, expected = torch.linalg.slogdet(jac)
+        _, log_det = planar_step(z, u, w, b)
+        assert sign > 0  # invertible and orientation preserving
+        assert torch.isfinite(log_det).all()
+        torch.testing.assert_close(log_det.view(()), expected, rtol=1e-6, atol=1e-7)
+
+
+def test_invertibility_constraint_holds_for_any_parameters():
+    g = torch.Generator().manual_seed(3)
+    for wu in [-1e4, -100.0, -30.0, -3.0, -1.0, 0.0, 2.0, 100.0]:
+        for _ in range(20):
+            u, w, _ = _step_params(6, wu, g)
+            w_uhat = (w * planar_reparameterise(u, w)).sum()
+            # w.u_hat = -1 + softplus(w.u): > -1 whenever that is representable (float64 gives
+            # -1 + 1e-22 = -1 exactly), and planar_step's determinant never uses the difference
+            expected = -1.0 + torch.nn.functional.softplus(torch.tensor(wu, dtype=torch.float64))
+            torch.testing.assert_close(w_uhat, expected, rtol=1e-9, atol=1e-9)
+            if wu > -30:
+                assert w_uhat > -1.0
+    # random (not constructed) parameters, at large scales as well
+    for scale in [1e-3, 1.0, 1e3]:
+        u = torch.randn(1000, 6, generator=g, dtype=torch.float64) * scale
+        w = torch.randn(1000, 6, generator=g, dtype=torch.float64) * scale
+        wu = (w * u).sum(-1)
+        w_uhat = (w * planar_reparameterise(u, w)).sum(-1)
+        ok = wu > -30
+        assert (w_uhat[ok] > -1.0).all()
+        assert (w_uhat >= -1.0 - 1e-9 * (1 + wu.abs())).all()
+        # and the step's determinant stays strictly positive even where w.u is huge and negative
+        z = torch.randn(1000, 4, 6, generator=g, dtype=torch.float64)
+        _, log_det = planar_step(z, u, w, torch.zeros(1000, 1, dtype=torch.float64))
+        assert torch.isfinite(log_det).all()
+
+
+@pytest.mark.parametrize("steps", [1, 4, 8])
+def test_flow_composition_log_det_matches_autograd_jacobian(steps):
+    d, cond_dim = 6, 5
+    torch.manual_seed(steps)
+    flow = ConditionalPlanarFlow(d, steps, cond_dim).double()
+    with torch.no_grad():  # random and adversarial parameters: scale the base, push some w.u very negative
+        flow.base.normal_(0.0, 1.5)
+        flow.amortise.weight.normal_(0.0, 0.5)
+        for k in range(0, steps, 2):
+            u, w = flow.base[k, :d], flow.base[k, d:2 * d]
+            u.copy_(-8.0 * w / w.norm() ** 2 * (k + 1) + 0.1 * torch.randn(d, dtype=torch.float64))
+    cond = torch.randn(1, cond_dim, dtype=torch.float64)
+    for _ in range(4):
+        z0 = torch.randn(1, 1, d, dtype=torch.float64)
+        jac = torch.autograd.functional.jacobian(lambda v: flow(v.view(1, 1, d), cond)[0].view(d), z0.view(d))
+        sign, expected = torch.linalg.slogdet(jac)
+        _, log_det = flow(z0, cond)
+        assert sign > 0
+        torch.testing.assert_close(log_det.view(()), expected, rtol=1e-6, atol=1e-6)
+    zk, log_det = ConditionalPlanarFlow(d, 0, cond_dim).double()(z0, cond)  # K = 0: identity
+    assert torch.equal(zk, z0) and torch.equal(log_det, torch.zeros(1, 1, dtype=torch.float64))
+
+
+def test_single_sample_kl_estimator_agrees_with_analytic_kl_without_flow():
+    g = torch.Generator().manual_seed(11)
+    b, d, s = 4, 6, 40000
+    mu_q, mu_p = torch.randn(b, d, generator=g, dtype=torch.float64), torch.randn(b, d, generator=g, dtype=torch.float64)
+    ls_q = 0.5 * torch.randn(b, d, generator=g, dtype=torch.float64)
+    ls_p = 0.5 * torch.randn(b, d, generator=g, dtype=torch.float64)
+    z0 = gaussian_sample(mu_q, ls_q, s, g)
+    kl, jac = kl_terms(z0, z0, torch.zeros(b, s, dtype=torch.float64), mu_q, ls_q, mu_p, ls_p)
+    assert kl.shape == (b, s) and torch.equal(jac, torch.zeros_like(jac))
+    analytic = gaussian_kl(mu_q, ls_q, mu_p, ls_p)
+    stderr = kl.std(dim=1) / s ** 0.5
+    assert ((kl.mean(dim=1) - analytic).abs() < 4.0 * stderr).all(), (kl.mean(dim=1), analytic, stderr)
+    # the log-density itself against torch.distributions
+    ref = torch.distributions.Normal(mu_q[:, None], ls_q.exp()[:, None]).log_prob(z0[:, :7]).sum(-1)
+    torch.testing.assert_close(gaussian_log_prob(z0[:, :7], mu_q, ls_q), ref)
+
+
+# --- shapes of every ablation, train and eval ----------------------------------------------------
+
+ABLATIONS = {
+    "default": {},
+    "no_recon": {"l1": 0.0},
+    "no_kl": {"l2": 0.0, "l3": 0.0},
+    "no_flow": {"flow_steps": 0},
+    "k1": {"flow_steps": 1},
+    "k8": {"flow_steps": 8},
+    "n1": {"samples": 1, "train_samples": 1},
+    "n30": {"samples": 30},
+    "mean_fusion": {"use_baf": False},
+    "latent2": {"latent_dim": 2},
+    "visibility": {"use_visibility": True, "kl_warmup_steps": 10, "free_nats": 0.5},
+}
+
+
+@pytest.mark.parametrize("name", list(ABLATIONS))
+def test_tvb_shapes_for_every_ablation(name):
+    cfg = dataclasses.replace(SMALL, **ABLATIONS[name])
+    torch.manual_seed(0)
+    model = build_model("tvb", cfg)
+    batch = make_batch()
+    model.train()
+    out = model(batch, step=3)
+    n = cfg.train_samples
+    assert out["candidates"].shape == (2, n, 3, 32, 32)
+    assert out["fused"].shape == out["uncertainty"].shape == (2, 3, 32, 32)
+    assert out["posterior"].shape == (2, 1, 3, 32, 32)
+    losses = out["losses"]
+    assert set(losses) == LOSS_KEYS and all(v.shape == () and torch.isfinite(v) for v in losses.values())
+    if cfg.flow_steps == 0:
+        assert losses["jacobian"] == 0
+    out["losses"]["total"].backward()
+    assert model.encoder.query.grad is not None and torch.isfinite(model.encoder.query.grad).all()
+    model.eval()
+    with torch.no_grad():
+        for samples in (None, 7):
+            out = model(make_batch(targets=False), samples=samples)
+            n = samples or cfg.samples
+            assert set(out) == {"candidates", "fused", "uncertainty"}
+            assert out["candidates"].shape == (2, n, 3, 32, 32)
+            assert out["fused"].shape == out["uncertainty"].shape == (2, 3, 32, 32)
+            assert (out["uncertainty"] >= 0).all()
+            if n == 1:
+                assert torch.allclose(out["uncertainty"], torch.zeros(()), atol=1e-3)
+
+
+def test_ablation_weights_enter_the_total_as_documented():
+    batch = make_batch()
+    for overrides in ({}, {"l1": 0.0}, {"l2": 0.0, "l3": 0.0}, {"flow_steps": 0}):
+        cfg = dataclasses.replace(SMALL, **overrides)
+        torch.manual_seed(0)
+        model = build_model("tvb", cfg).train()
+        t = model(batch, generator=torch.Generator().manual_seed(0))["losses"]
+        expected = (cfg.l1 * t["recon"] + cfg.l2 * t["kl"] + cfg.l3 * t["jacobian"]
+                    + cfg.fused_weight * t["fused_seg"] + cfg.iou_weight * t["iou"])
+        torch.testing.assert_close(t["total"], expected)
+
+
+@pytest.mark.parametrize("mode", ["train", "eval"])
+def test_cvt_shapes(mode):
+    torch.manual_seed(0)
+    model = build_model("cvt", SMALL_CVT).train(mode == "train")
+    with torch.set_grad_enabled(mode == "train"):
+        out = model(make_batch())
+    assert out["candidates"].shape == (2, 1, 3, 32, 32)
+    assert out["fused"].shape == out["uncertainty"].shape == (2, 3, 32, 32)
+    assert torch.equal(out["uncertainty"], torch.zeros_like(out["uncertainty"]))
+    assert set(out["losses"]) == {"total", "fused_seg", "iou"}
+    assert all(torch.isfinite(v) for v in out["losses"].values())
+    if mode == "train":
+        out["losses"]["total"].backward()
+    out = model.eval()(make_batch(targets=False))
+    assert "losses" not in out and out["fused"].shape == (2, 3, 32, 32)
+
+
+# --- the encoder runs once per frame, whatever N is ----------------------------------------------
+
+@pytest.mark.parametrize("samples", [1, 30])
+def test_per_frame_parts_run_once_whatever_n(samples):
+    torch.manual_seed(0)
+    model = build_model("tvb", SMALL)
+    calls: dict[str, int] = {}
+    for name in ("encoder", "prior", "posterior", "decoder", "head", "fusion", "flow"):
+        getattr(model, name).register_forward_hook(
+            lambda module, args, output, name=name: calls.__setitem__(name, calls.get(name, 0) + 1))
+    batch = make_batch()
+    model.eval()
+    with torch.no_grad():
+        model(make_batch(targets=False), samples=samples)
+    assert calls == {"encoder": 1, "prior": 1, "decoder": 1, "head": 1, "fusion": 1}
+    calls.clear()
+    model.train()
+    model(batch, samples=samples)
+    # training adds the posterior path only: the posterior net, the flow, and the head once more
+    assert calls == {"encoder": 1, "prior": 1, "decoder": 1, "head": 2, "fusion": 1, "posterior": 1, "flow": 1}
+
+
+# --- overfitting a fixed tiny batch ----------------------------------------------------------------
+
+# wider than SMALL (a few seconds more) so that 60 steps are enough; the KL is annealed over 1000
+# steps so that the posterior's early KL growth does not mask the segmentation losses falling
+FIT = {"embed_dim": 32, "head_channels": 16, "kl_warmup_steps": 1000}
+FIT_TVB = dataclasses.replace(SMALL, decoder_channels=(16, 16), latent_channels=(16, 16, 16, 16), **FIT)
+FIT_CVT = dataclasses.replace(SMALL_CVT, decoder_channels=(16, 16, 16), latent_channels=(16, 16, 16), **FIT)
+
+
+@pytest.mark.parametrize("kind", ["tvb", "cvt"])
+def test_sixty_adam_steps_overfit_a_tiny_batch(kind):
+    torch.manual_seed(0)
+    model = build_model(kind, FIT_TVB if kind == "tvb" else FIT_CVT).train()
+    batch = make_batch(batch=2, seed=5)
+    g = torch.Generator().manual_seed(1)  # blobs of 4x4 cells, as fittable from an 8x8 query as from 4x4
+    batch["bev"] = (torch.nn.functional.interpolate(torch.rand(2, 3, 8, 8, generator=g), size=(32, 32)) > 0.6).float()
+    optimiser = torch.optim.Adam(model.parameters(), lr=1e-2)
+    g = torch.Generator().manual_seed(0)
+    history = []
+    for step in range(60):
+        out = model(batch, step=step, generator=g) if kind == "tvb" else model(batch)
+        loss = out["losses"]["total"]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        history.append(loss.item())
+    start, end = history[0], sum(history[-5:]) / 5
+    assert end < (0.7 if kind == "tvb" else 0.6) * start, ([round(h, 3) for h in history], {k: round(v.item(), 3) for k, v in out["losses"].items()})
+
+
+# --- checkpoints -------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["tvb", "cvt"])
+def test_checkpoint_round_trip_gives_the_same_outputs(kind, tmp_path):
+    torch.manual_seed(0)
+    cfg = SMALL if kind == "tvb" else SMALL_CVT
+    model = build_model(kind, cfg)
+    model.train()
+    model(make_batch())  # move BatchNorm's running statistics off their defaults
+    model.eval()
+    path = tmp_path / "sub" / "model.pt"
+    save(path, model, cfg, extra={"step": 12})
+    ckpt = load(path)
+    assert ckpt.kind == kind and ckpt.config == cfg and ckpt.extra == {"step": 12}
+    assert not ckpt.model.training
+    batch = make_batch(targets=False, seed=9)
+    with torch.no_grad():
+        kwargs = (lambda: {"generator": torch.Generator().manual_seed(4)}) if kind == "tvb" else dict
+        a, b = model(batch, **kwargs()), ckpt.model(batch, **kwargs())
+    for key in a:
+        assert torch.equal(a[key], b[key]), key
+
+
+def test_checkpoint_whose_config_does_not_fit_its_weights(tmp_path):
+    model = build_model("tvb", SMALL)
+    path = tmp_path / "model.pt"
+    save(path, model, SMALL)
+    data = torch.load(path, weights_only=True)
+    data["config"]["head_channels"] = 4  # a valid config, but not these weights
+    torch.save(data, path)
+    with pytest.raises(CheckpointError, match=r"head\.features\.weight"):
+        load(path)
+    data["config"]["head_channels"] = SMALL.head_channels
+    data["config"]["flow_steps"] = 2
+    torch.save(data, path)
+    with pytest.raises(CheckpointError, match=r"flow\.base"):
+        load(path)
+    data["config"]["flow_steps"] = SMALL.flow_steps
+    data["config"]["no_such_knob"] = 1
+    torch.save(data, path)
+    with pytest.raises(CheckpointError, match="no_such_knob"):
+        load(path)
+    with pytest.raises(CheckpointError):  # save() refuses a config that is not the model's
+        save(path, model, dataclasses.replace(SMALL, head_channels=4))
+
+
+def test_missing_and_foreign_checkpoint_files(tmp_path):
+    with pytest.raises(CheckpointError, match="not found"):
+        load(tmp_path / "nope.pt")
+    text = tmp_path / "notes.pt"
+    text.write_text("not a checkpoint\n")
+    with pytest.raises(CheckpointError, match="not a readable checkpoint"):
+        load(text)
+    other = tmp_path / "other.pt"
+    torch.save({"weights": torch.zeros(3)}, other)
+    with pytest.raises(CheckpointError, match="not a coperc checkpoint"):
+        load(other)
+    assert isinstance(PRESETS["tvb"], ModelConfig)
