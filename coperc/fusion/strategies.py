@@ -1,0 +1,240 @@
+"""Map-level fusion strategies behind one interface: `fuse(FusionInput) -> probabilities (3, H, W)`.
+
+Every input is already in the ego's frame (see coperc.fusion.warp). Each received agent comes
+with a valid mask: a cell outside its view is unknown and never counts, neither as zero nor as
+background. The ego is valid everywhere, so every cell has at least one contributor.
+
+The ego's own map for the map-level strategies (ego, mean, max, attention) is `ego_fused` (its
+TVB + BAF output) when given, else the mean of its candidates; so with no peers every strategy
+returns exactly what `EgoOnly` returns. A peer's map is the mean of what it sent (its
+candidates, or its single confidence map).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+import torch
+
+from coperc.fusion.warp import warp_to_ego
+from coperc.geometry import BevGrid
+from coperc.models.baf import _EPS, BevAttentionFusion
+from coperc.models.config import NUM_CLASSES
+
+
+def _as_mask(valid: torch.Tensor) -> torch.Tensor:
+    valid = torch.as_tensor(valid)
+    return valid > 0.5 if valid.is_floating_point() else valid.to(torch.bool)
+
+
+@dataclass
+class AgentMaps:
+    """One received agent, warped into the ego frame.
+
+    probs: candidates (N_a, 3, H, W) or a confidence map (1, 3, H, W) (a (3, H, W) map is
+    taken as (1, 3, H, W)); valid: (H, W) mask of ego cells inside the agent's view (float
+    masks are thresholded at 0.5).
+    """
+
+    probs: torch.Tensor
+    valid: torch.Tensor
+
+    def __post_init__(self) -> None:
+        if self.probs.dim() == 3:
+            self.probs = self.probs[None]
+        self.valid = _as_mask(self.valid).to(self.probs.device)
+        if self.probs.dim() != 4 or self.probs.shape[1] != NUM_CLASSES or self.probs.shape[0] < 1:
+            raise ValueError(f"agent probs must be (N_a, {NUM_CLASSES}, H, W), got {tuple(self.probs.shape)}")
+        if tuple(self.valid.shape) != tuple(self.probs.shape[-2:]):
+            raise ValueError(f"agent valid mask must be {tuple(self.probs.shape[-2:])}, got {tuple(self.valid.shape)}")
+
+    @classmethod
+    def from_message(
+        cls,
+        probs: torch.Tensor,
+        sender_pose: np.ndarray | torch.Tensor,
+        ego_pose: np.ndarray | torch.Tensor,
+        grid: BevGrid,
+        *,
+        mode: str = "bilinear",
+    ) -> AgentMaps:
+        """Warp a received map (N_a, 3, H, W) or (3, H, W), with the sender's pose at capture, into the ego frame."""
+        warped, valid = warp_to_ego(probs, sender_pose, ego_pose, grid, mode=mode)
+        return cls(warped, valid)
+
+
+@dataclass
+class FusionInput:
+    """What the ego fuses: its own candidates (N, 3, H, W), the received agents, and optionally
+    `ego_fused` (3, H, W), the ego's own TVB + BAF probabilities."""
+
+    ego: torch.Tensor
+    agents: Sequence[AgentMaps] = field(default_factory=tuple)
+    ego_fused: torch.Tensor | None = None
+
+    def __post_init__(self) -> None:
+        self.agents = tuple(self.agents)
+        if self.ego.dim() != 4 or self.ego.shape[1] != NUM_CLASSES or self.ego.shape[0] < 1:
+            raise ValueError(f"ego candidates must be (N, {NUM_CLASSES}, H, W), got {tuple(self.ego.shape)}")
+        size = tuple(self.ego.shape[-2:])
+        if self.ego_fused is not None and tuple(self.ego_fused.shape) != (NUM_CLASSES,) + size:
+            raise ValueError(f"ego_fused must be {(NUM_CLASSES,) + size}, got {tuple(self.ego_fused.shape)}")
+        for k, agent in enumerate(self.agents):
+            if tuple(agent.probs.shape[-2:]) != size:
+                raise ValueError(f"agent {k} maps are {tuple(agent.probs.shape[-2:])}, the ego's {size}")
+
+    def ego_map(self) -> torch.Tensor:
+        """The ego's own best map (3, H, W): `ego_fused` if given, else the mean of its candidates."""
+        return self.ego_fused if self.ego_fused is not None else self.ego.mean(dim=0)
+
+    def stacked(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Per-agent maps (1 + A, 3, H, W), ego first, and their valid masks (1 + A, H, W)."""
+        ego = self.ego_map()
+        maps = [ego] + [a.probs.mean(dim=0) for a in self.agents]
+        valid = [torch.ones(ego.shape[-2:], dtype=torch.bool, device=ego.device)] + [a.valid for a in self.agents]
+        return torch.stack(maps), torch.stack(valid)
+
+
+@runtime_checkable
+class FusionStrategy(Protocol):
+    """The one fusion interface: a name for reports and `fuse` -> fused probabilities (3, H, W)."""
+
+    name: str
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor: ...
+
+
+class EgoOnly:
+    """No cooperation (the 'No fusion' / CVT row of CoBEVT's and the paper's tables): the ego's own map."""
+
+    name = "ego"
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor:
+        return inputs.ego_map().clone()
+
+
+class MeanFusion:
+    """Late fusion by averaging (CoBEVT's 'Map fusion' style): per-cell mean of the agents valid there."""
+
+    name = "mean"
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor:
+        maps, valid = inputs.stacked()
+        total = torch.where(valid[:, None], maps, 0.0).sum(dim=0)
+        return total / valid.sum(dim=0).to(maps.dtype)  # the ego counts everywhere: never zero
+
+
+class MaxFusion:
+    """F-Cooper's element-wise max-out (Chen et al. 2019), applied to probability maps: per-cell max over valid agents."""
+
+    name = "max"
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor:
+        maps, valid = inputs.stacked()
+        return torch.where(valid[:, None], maps, -torch.inf).amax(dim=0)
+
+
+class AttentionFusion:
+    """Per-cell attention across agents without learned weights (a parameter-free AttFuse/DiscoNet-style baseline).
+
+    score = sum over classes of |p - 0.5| (confidence) / temperature; softmax over the agents
+    valid at the cell; the fused map is the score-weighted sum of the agents' maps.
+    """
+
+    name = "attention"
+
+    def __init__(self, temperature: float = 0.1) -> None:
+        if not temperature > 0:
+            raise ValueError(f"temperature must be > 0, got {temperature}")
+        self.temperature = float(temperature)
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor:
+        maps, valid = inputs.stacked()
+        score = (maps - 0.5).abs().sum(dim=1) / self.temperature                # (1 + A, H, W)
+        weights = torch.where(valid, score, -torch.inf).softmax(dim=0)        # exactly 0 where invalid
+        return (weights[:, None] * torch.where(valid[:, None], maps, 0.0)).sum(dim=0)
+
+
+def masked_baf_logits(module: BevAttentionFusion, probs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """`BevAttentionFusion.forward` for one candidate set (N, 3, H, W) where candidate n counts only where valid[n] (N, H, W).
+
+    With every mask all True this is the module's own forward (tests check it to float
+    round-off). With masks, each step skips invalid cells:
+    - the pooled descriptor (per-class mean and max) of a candidate is taken over its valid cells,
+      so a peer's score reflects what it saw, not the size of its blind area;
+    - BAF's global weights g_n = softmax_n(score_n) become, per cell, a softmax over the
+      candidates valid there. Where all are valid this is exactly g_n; elsewhere the valid
+      candidates keep their relative weights (g_n / sum of the valid g_k): the BAF of the subset
+      that sees the cell. A candidate's weight is exactly 0 where it is invalid;
+    - invalid cells are zeroed before the spatial-attention conv, as the conv's zero padding
+      treats the map's own edge, so a peer's view boundary acts like a map edge.
+    The final conv over [M, A] still mixes neighbouring cells, so within kernel // 2 cells of a
+    peer's view boundary the result may differ from ego-only even on the ego-only side.
+    Returns logits (3, H, W).
+    """
+    valid = valid.to(device=probs.device, dtype=torch.bool)
+    filled = torch.where(valid[:, None], probs, 0.0)                                       # (N, 3, H, W)
+    count = valid.sum(dim=(1, 2)).clamp_min(1).to(probs.dtype)[:, None]                   # (N, 1)
+    mean_desc = filled.sum(dim=(2, 3)) / count
+    max_desc = torch.where(valid[:, None], probs, -torch.inf).amax(dim=(2, 3))
+    max_desc = torch.where(torch.isfinite(max_desc), max_desc, 0.0)                         # an all-invalid candidate
+    score = module.score(torch.cat([mean_desc, max_desc], dim=-1)).squeeze(-1)             # (N,)
+    weights = torch.where(valid, score[:, None, None], -torch.inf).softmax(dim=0)[:, None]  # (N, 1, H, W)
+    pooled = torch.stack([filled.mean(dim=1), filled.amax(dim=1)], dim=1)                   # (N, 2, H, W)
+    spatial = torch.relu(module.spatial(pooled))                                            # (N, 1, H, W)
+    weighted = weights * filled
+    mean = weighted.sum(dim=0)
+    attended = (weighted * spatial).sum(dim=0)
+    return torch.logit(mean, eps=_EPS) + module.out(torch.cat([mean, attended], dim=0)[None])[0]
+
+
+class CooperativeBAF:
+    """The paper's BAF (Eq. 11-13) across vehicles: every agent's warped candidates form one candidate set.
+
+    The module is typically the ego TVB's trained `model.fusion`. An agent's candidates count
+    only inside its valid mask (see `masked_baf_logits`). Each candidate is weighted on its own,
+    so an agent that sends N candidates weighs about N times one that sends a single confidence map.
+    """
+
+    name = "baf"
+
+    def __init__(self, module: BevAttentionFusion) -> None:
+        self.module = module
+
+    def fuse(self, inputs: FusionInput) -> torch.Tensor:
+        ego = inputs.ego
+        probs = torch.cat([ego] + [a.probs.to(ego.dtype) for a in inputs.agents], dim=0)
+        ego_valid = torch.ones((ego.shape[0],) + tuple(ego.shape[-2:]), dtype=torch.bool, device=ego.device)
+        valid = torch.cat([ego_valid] + [a.valid.expand(a.probs.shape[0], -1, -1) for a in inputs.agents], dim=0)
+        return torch.sigmoid(masked_baf_logits(self.module, probs, valid))
+
+
+KNOWN_STRATEGIES = ("ego", "mean", "max", "baf", "attention")
+
+
+def build_strategies(
+    names: Sequence[str], baf_module: BevAttentionFusion | None = None, *, attention_temperature: float = 0.1
+) -> list[FusionStrategy]:
+    """Strategies for `names`, in that order. 'baf' needs `baf_module` (typically the ego TVB's `model.fusion`)."""
+    if isinstance(names, str):
+        raise ValueError(f"names must be a sequence of strategy names, got the string {names!r}")
+    out: list[FusionStrategy] = []
+    for name in names:
+        if name == "ego":
+            out.append(EgoOnly())
+        elif name == "mean":
+            out.append(MeanFusion())
+        elif name == "max":
+            out.append(MaxFusion())
+        elif name == "baf":
+            if baf_module is None:
+                raise ValueError("fusion strategy 'baf' needs a BevAttentionFusion module (the ego TVB's model.fusion)")
+            out.append(CooperativeBAF(baf_module))
+        elif name == "attention":
+            out.append(AttentionFusion(attention_temperature))
+        else:
+            raise ValueError(f"unknown fusion strategy {name!r}; known: {', '.join(KNOWN_STRATEGIES)}")
+    return out
