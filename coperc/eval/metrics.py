@@ -91,11 +91,21 @@ def expected_calibration_error(prob: np.ndarray, target: np.ndarray, bins: int =
     return float(total / max(p.size, 1))
 
 
-def _distance(a: np.ndarray, b: np.ndarray) -> float:
-    """1 - IoU of two binary maps (all classes pooled); two empty maps are identical."""
-    inter = np.logical_and(a, b).sum()
-    union = np.logical_or(a, b).sum()
-    return 0.0 if union == 0 else 1.0 - inter / union
+def _pairwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(len(a), len(b)) matrix of 1 - IoU between binary maps (all classes pooled).
+
+    Intersections come from one matrix product of the flattened maps; two empty maps are identical.
+    """
+    fa = a.reshape(len(a), -1).astype(np.float32)
+    fb = b.reshape(len(b), -1).astype(np.float32)
+    inter = fa @ fb.T
+    union = fa.sum(1)[:, None] + fb.sum(1)[None, :] - inter
+    return np.where(union > 0, 1.0 - inter / np.maximum(union, 1.0), 0.0)
+
+
+def _mean_off_diagonal(d: np.ndarray) -> float:
+    n = len(d)
+    return float((d.sum() - np.trace(d)) / (n * (n - 1))) if n > 1 else 0.0
 
 
 def generalised_energy_distance(samples: np.ndarray, targets: np.ndarray) -> float:
@@ -106,9 +116,5 @@ def generalised_energy_distance(samples: np.ndarray, targets: np.ndarray) -> flo
     """
     s = np.asarray(samples) > 0.5
     y = np.asarray(targets) > 0.5
-    cross = np.mean([_distance(a, b) for a in s for b in y])
-    within_s = np.mean([_distance(s[i], s[j]) for i in range(len(s)) for j in range(len(s)) if i != j]) \
-        if len(s) > 1 else 0.0
-    within_y = np.mean([_distance(y[i], y[j]) for i in range(len(y)) for j in range(len(y)) if i != j]) \
-        if len(y) > 1 else 0.0
-    return float(2.0 * cross - within_s - within_y)
+    cross = float(_pairwise_distance(s, y).mean())
+    return 2.0 * cross - _mean_off_diagonal(_pairwise_distance(s, s)) - _mean_off_diagonal(_pairwise_distance(y, y))

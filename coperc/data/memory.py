@@ -1,0 +1,64 @@
+"""A whole dataset split held in memory as compact tensors, for training and evaluation.
+
+Decoding nine PNGs per sample costs far more than a training step of the CPU-sized models,
+so a split is read once (uint8 images, bool targets: about 150 kB per sample at the default
+size) and batches are sliced from memory.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+
+from coperc.data.opv2v import Opv2vDataset
+from coperc.progress import progress
+
+
+@dataclass
+class SplitInMemory:
+    """Every sample of one split: images uint8 (S, Ncam, 3, H, W), bev bool (S, 3, Hb, Wb), ...
+
+    `skipped` lists the files that were bad and left out (path -> reason).
+    """
+
+    images: torch.Tensor
+    intrinsics: torch.Tensor
+    cam_to_ego: torch.Tensor
+    bev: torch.Tensor
+    visibility: torch.Tensor
+    names: list[str]
+    skipped: dict[str, str]
+
+    @classmethod
+    def load(cls, root: str | Path, split: str, limit: int | None = None) -> SplitInMemory:
+        """Read `split` of the OPV2V-layout folder `root` (bad samples are skipped and listed)."""
+        data = Opv2vDataset(root, split, on_error="skip")
+        keys = data.keys[:limit] if limit else data.keys
+        columns: dict[str, list[torch.Tensor]] = {k: [] for k in
+                                                  ("images", "intrinsics", "cam_to_ego", "bev", "visibility")}
+        names = []
+        for index in progress(range(len(keys)), len(keys), f"loading {split}", unit="samples"):
+            sample = data[index]
+            columns["images"].append((sample["images"] * 255.0).round().to(torch.uint8))
+            columns["intrinsics"].append(sample["intrinsics"])
+            columns["cam_to_ego"].append(sample["cam_to_ego"])
+            columns["bev"].append(sample["bev"] > 0.5)
+            columns["visibility"].append(sample["visibility"] > 0.5)
+            names.append(f"{sample['scenario']}/{sample['cav_id']}/{sample['timestamp']:06d}")
+        stacked = {k: torch.stack(v) for k, v in columns.items()}
+        return cls(names=names, skipped=dict(data.skipped), **stacked)
+
+    def __len__(self) -> int:
+        return len(self.names)
+
+    def batch(self, index: torch.Tensor, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
+        """The model's batch dict (DESIGN.md tensors, float) for sample indices `index`."""
+        return {
+            "images": self.images[index].to(device).float().div_(255.0),
+            "intrinsics": self.intrinsics[index].to(device),
+            "cam_to_ego": self.cam_to_ego[index].to(device),
+            "bev": self.bev[index].to(device).float(),
+            "visibility": self.visibility[index].to(device).float(),
+        }

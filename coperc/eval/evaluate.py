@@ -1,0 +1,118 @@
+"""Score a trained TVB or CVT on a dataset split: IoU both ways, calibration, candidate diversity.
+
+`evaluate` runs the model over the split in batches and returns plain numbers (JSON-ready);
+`bev_panel` draws what one sample looks like to each model, for `coperc eval --pictures`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from coperc.data.memory import SplitInMemory
+from coperc.eval.metrics import IoUAccumulator, generalised_energy_distance
+from coperc.eval.pictures import colour_bev, label
+from coperc.models.config import NUM_CLASSES
+from coperc.progress import progress
+
+CLASS_NAMES = ("vehicle", "drivable", "lane")
+
+
+@dataclass
+class Scores:
+    """Accumulates one model's figures over a split."""
+
+    bins: int = 10
+    iou: IoUAccumulator = field(default_factory=lambda: IoUAccumulator(NUM_CLASSES))
+    ged: list[float] = field(default_factory=list)
+    # per confidence bin: cell count, summed confidence, summed positives (ECE over the whole split)
+    calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, 10)))
+
+    def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool) -> None:
+        """One frame: fused probabilities (3, H, W), candidate probabilities (N, 3, H, W), target."""
+        self.iou.add(fused, target)
+        p, y = fused.ravel().astype(np.float64), (target.ravel() > 0.5)
+        which = np.clip((p * self.bins).astype(int), 0, self.bins - 1)
+        self.calibration += np.stack([np.bincount(which, minlength=self.bins),
+                                      np.bincount(which, weights=p, minlength=self.bins),
+                                      np.bincount(which, weights=y, minlength=self.bins)])
+        if diversity and len(candidates) > 1:
+            self.ged.append(generalised_energy_distance(candidates >= 0.5, target[None]))
+
+    def ece(self) -> float:
+        """Expected calibration error of every cell and class of the split, 10 equal-width bins."""
+        count, conf, pos = self.calibration
+        return float(np.abs(conf - pos).sum() / max(count.sum(), 1.0))
+
+    def summary(self) -> dict[str, object]:
+        """IoU per class both ways and their means, ECE, and GED^2 when candidates differ."""
+        opv2v, cvt = self.iou.opv2v(), self.iou.cvt()
+        out: dict[str, object] = {
+            "frames": len(self.iou.per_frame),
+            "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
+            "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
+            "mean_iou_opv2v": finite_or_none(np.nanmean(opv2v)),
+            "mean_iou_cvt": finite_or_none(np.nanmean(cvt)),
+            "ece": self.ece(),
+        }
+        if self.ged:
+            out["ged2"] = float(np.mean(self.ged))
+        return out
+
+
+def finite_or_none(value: float) -> float | None:
+    """A float for JSON; NaN (undefined, e.g. a class never present) becomes None."""
+    return None if not math.isfinite(float(value)) else float(value)
+
+
+@torch.inference_mode()
+def predict(model: torch.nn.Module, batch: dict[str, torch.Tensor], samples: int | None,
+            generator: torch.Generator | None) -> dict[str, torch.Tensor]:
+    """Fused probabilities (B, 3, H, W), candidate probabilities (B, N, 3, H, W), uncertainty."""
+    inputs = {k: batch[k] for k in ("images", "intrinsics", "cam_to_ego")}
+    out = model(inputs) if model.kind == "cvt" else model(inputs, samples=samples, generator=generator)
+    return {"fused": torch.sigmoid(out["fused"]).float(), "candidates": torch.sigmoid(out["candidates"]).float(),
+            "uncertainty": out["uncertainty"].float()}
+
+
+def evaluate(model: torch.nn.Module, split: SplitInMemory, *, samples: int | None = None,
+             batch_size: int = 8, seed: int = 0, device: str = "cpu", diversity: bool = True,
+             label_text: str = "eval") -> dict[str, object]:
+    """Every figure of `model` on `split` (eval mode; the model is left in eval mode)."""
+    model.eval()
+    generator = torch.Generator(device=device).manual_seed(seed)
+    scores = Scores()
+    starts = range(0, len(split), batch_size)
+    for start in progress(starts, len(starts), label_text, unit="batches"):
+        index = torch.arange(start, min(start + batch_size, len(split)))
+        batch = split.batch(index, device)
+        pred = predict(model, batch, samples, generator)
+        target = batch["bev"].cpu().numpy()
+        fused, cands = pred["fused"].cpu().numpy(), pred["candidates"].cpu().numpy()
+        for b in range(len(index)):
+            scores.add(fused[b], cands[b], target[b], diversity)
+    return scores.summary()
+
+
+def _heat(values: np.ndarray, top: float) -> np.ndarray:
+    """(H, W) values in [0, top] -> RGB heat map."""
+    scaled = np.clip(values / max(top, 1e-6) * 255.0, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(cv2.applyColorMap(scaled, cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)
+
+
+def bev_panel(target: np.ndarray, panels: list[tuple[str, np.ndarray]], uncertainty: np.ndarray | None,
+              scale: int = 2) -> np.ndarray:
+    """One row: ground truth, then each (title, probabilities (3, H, W)), then the uncertainty map."""
+    tiles = [("ground truth", colour_bev(target))] + [(t, colour_bev(p)) for t, p in panels]
+    if uncertainty is not None:
+        spread = uncertainty.max(axis=0)
+        tiles.append((f"uncertainty (max {spread.max():.2f})", _heat(spread, 0.5)))
+    row = []
+    for title, tile in tiles:
+        big = cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+        row += [label(np.ascontiguousarray(big), title), np.full((big.shape[0], 3, 3), 255, np.uint8)]
+    return np.concatenate(row[:-1], axis=1)

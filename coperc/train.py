@@ -1,0 +1,215 @@
+"""Training of TVB and the CVT baseline: every knob is in TrainConfig, read from a small YAML file.
+
+    coperc train --config configs/tvb.yaml --data data/v1 --out runs/tvb
+
+The loop is plain: AdamW, linear warm-up then cosine decay, gradient clipping, bf16 autocast on a
+GPU. Every `val_every` steps the model is scored on the validate split; the out folder gets
+log.jsonl (one JSON object per logged step), curves.png (loss and IoU), last.pt (weights,
+optimiser and step: what --resume reads) and best.pt (weights only, best validation mean IoU:
+the file to ship).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from coperc.data.memory import SplitInMemory
+from coperc.eval.evaluate import evaluate
+from coperc.models import checkpoint
+from coperc.models.config import PRESETS, ModelConfig
+from coperc.progress import progress
+
+
+class TrainConfigError(ValueError):
+    """A training config file is missing, malformed, or holds a bad value."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """What to train and how. `model` overrides fields of the ModelConfig preset `preset`."""
+
+    kind: str = "tvb"              # "tvb" or "cvt"
+    preset: str = "tvb"            # a name in coperc.models.config.PRESETS
+    model: dict[str, Any] = field(default_factory=dict)
+    steps: int = 2000
+    batch_size: int = 8
+    lr: float = 2e-3
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    grad_clip: float = 5.0
+    val_every: int = 250
+    val_samples: int = 8           # TVB candidates per frame during validation (cheaper than N)
+    val_limit: int = 0             # validate on the first this many samples (0: all)
+    seed: int = 0
+    threads: int = 0               # torch CPU threads (0: leave torch's default)
+
+    def model_config(self) -> ModelConfig:
+        """The ModelConfig this run trains."""
+        return dataclasses.replace(PRESETS[self.preset], **{
+            k: tuple(v) if isinstance(v, list) else v for k, v in self.model.items()})
+
+
+def load_train_config(path: str | Path) -> TrainConfig:
+    """Read a training YAML; every problem is a TrainConfigError naming the file and the key."""
+    path = Path(path)
+    if not path.is_file():
+        raise TrainConfigError(f"{path}: no such training config")
+    try:
+        doc = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        raise TrainConfigError(f"{path}: not valid YAML ({err})") from None
+    if not isinstance(doc, dict):
+        raise TrainConfigError(f"{path}: expected a mapping of settings, got {type(doc).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(doc) - set(fields))
+    if unknown:
+        raise TrainConfigError(f"{path}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    defaults = TrainConfig()
+    for key, value in doc.items():
+        expected = type(getattr(defaults, key))
+        ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
+        if not ok or isinstance(value, bool) != (expected is bool):
+            raise TrainConfigError(f"{path}: {key}: expected {expected.__name__}, got {value!r}")
+    config = TrainConfig(**doc)
+    if config.kind not in checkpoint.MODELS:
+        raise TrainConfigError(f"{path}: kind: expected one of {sorted(checkpoint.MODELS)}, got {config.kind!r}")
+    if config.preset not in PRESETS:
+        raise TrainConfigError(f"{path}: preset: expected one of {sorted(PRESETS)}, got {config.preset!r}")
+    for key in ("steps", "batch_size", "val_every", "val_samples"):
+        if getattr(config, key) < 1:
+            raise TrainConfigError(f"{path}: {key}: expected at least 1, got {getattr(config, key)}")
+    try:
+        config.model_config()
+    except (TypeError, ValueError) as err:
+        raise TrainConfigError(f"{path}: model: {err}") from None
+    return config
+
+
+def learning_rate(config: TrainConfig, step: int) -> float:
+    """Linear warm-up to `lr`, then cosine decay to a tenth of it at the last step."""
+    if step < config.warmup_steps:
+        return config.lr * (step + 1) / config.warmup_steps
+    progress_ = (step - config.warmup_steps) / max(config.steps - config.warmup_steps, 1)
+    return config.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(progress_, 1.0))))
+
+
+def check_grid(model_config: ModelConfig, split: SplitInMemory, where: str) -> None:
+    """The dataset's BEV targets must have the model's grid size."""
+    shape = tuple(split.bev.shape[-2:])
+    if shape != (model_config.bev_height, model_config.bev_width):
+        raise TrainConfigError(f"{where}: BEV targets are {shape[0]}x{shape[1]} but the model predicts "
+                               f"{model_config.bev_height}x{model_config.bev_width}; set model.bev_height/"
+                               f"bev_width/bev_resolution to the dataset's grid")
+
+
+def plot_curves(log_path: Path, out_png: Path) -> None:
+    """Training loss and validation IoU against step, from log.jsonl."""
+    from matplotlib.figure import Figure  # no pyplot: no global state, no display needed
+
+    rows = [json.loads(line) for line in log_path.read_text().splitlines() if line.strip()]
+    train = [r for r in rows if r["split"] == "train"]
+    val = [r for r in rows if r["split"] == "validate"]
+    fig = Figure(figsize=(10, 3.8))
+    ax_loss, ax_iou = fig.subplots(1, 2)
+    if train:
+        ax_loss.plot([r["step"] for r in train], [r["total"] for r in train], label="total")
+        for key in ("recon", "fused_seg", "iou", "kl_estimate"):
+            if key in train[0]:
+                ax_loss.plot([r["step"] for r in train], [r[key] for r in train], label=key, lw=0.8)
+        ax_loss.legend(fontsize=7)
+    ax_loss.set_xlabel("step"), ax_loss.set_title("training loss")
+    for name in ("vehicle", "drivable", "lane"):
+        ax_iou.plot([r["step"] for r in val], [r["iou_cvt"][name] or 0.0 for r in val], marker=".", label=name)
+    ax_iou.set_xlabel("step"), ax_iou.set_title("validation IoU (accumulated)"), ax_iou.set_ylim(0, 1)
+    ax_iou.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out_png, dpi=110)
+
+
+def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: bool = False,
+          device: str = "cpu") -> dict[str, Any]:
+    """Train one model; returns the best validation figures. See the module docstring for files."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    torch.manual_seed(config.seed)
+    model_config = config.model_config()
+    train_split = SplitInMemory.load(data, "train")
+    val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
+    check_grid(model_config, train_split, f"{data}/train")
+    check_grid(model_config, val_split, f"{data}/validate")
+
+    model = checkpoint.build_model(config.kind, model_config).to(device)
+    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    log_path, last_path, best_path = out / "log.jsonl", out / "last.pt", out / "best.pt"
+    step, best = 0, {"mean_iou_cvt": -1.0}
+    if resume:
+        if not last_path.is_file():
+            raise TrainConfigError(f"--resume: {last_path} does not exist; start without --resume")
+        saved = checkpoint.load(last_path, map_location=device)
+        if saved.config != model_config or saved.kind != config.kind:
+            raise TrainConfigError(f"--resume: {last_path} holds a different model than {config.kind} "
+                                   f"with this config; use a new --out")
+        model.load_state_dict(saved.model.state_dict())
+        optimiser.load_state_dict(saved.extra["optimizer"])
+        step, best = int(saved.extra["step"]), dict(saved.extra["best"])
+    elif log_path.exists():
+        log_path.unlink()
+
+    generator = torch.Generator().manual_seed(config.seed + step)
+    order = torch.randperm(len(train_split), generator=generator)
+    cursor, last_loss = 0, float("nan")
+    autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.startswith("cuda"))
+    started = time.perf_counter()
+    remaining = range(step, config.steps)
+    for step in progress(remaining, len(remaining), f"train {config.kind}", unit="steps",
+                         status=lambda: f"loss {last_loss:.3f}"):
+        model.train()
+        if cursor + config.batch_size > len(order):
+            order, cursor = torch.randperm(len(train_split), generator=generator), 0
+        batch = train_split.batch(order[cursor:cursor + config.batch_size], device)
+        cursor += config.batch_size
+        for group in optimiser.param_groups:
+            group["lr"] = learning_rate(config, step)
+        with autocast:
+            out_ = model(batch) if config.kind == "cvt" else model(batch, step=step, generator=generator)
+        losses = out_["losses"]
+        optimiser.zero_grad(set_to_none=True)
+        losses["total"].backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimiser.step()
+        last_loss = losses["total"].item()
+        done = step + 1
+        if done % 25 == 0 or done == config.steps:
+            row = {"split": "train", "step": done, "lr": learning_rate(config, step),
+                   "elapsed_s": time.perf_counter() - started, **{k: v.item() for k, v in losses.items()}}
+            _append(log_path, row)
+        if done % config.val_every == 0 or done == config.steps:
+            figures = evaluate(model, val_split, samples=config.val_samples, device=device, diversity=False,
+                               label_text="validate")
+            _append(log_path, {"split": "validate", "step": done, **figures})
+            if (figures["mean_iou_cvt"] or 0.0) > best["mean_iou_cvt"]:
+                best = {"step": done, **figures}
+                checkpoint.save(best_path, model, model_config,
+                                {"step": done, "validate": figures, "train_config": dataclasses.asdict(config)})
+            checkpoint.save(last_path, model, model_config,
+                            {"step": done, "best": best, "optimizer": optimiser.state_dict(),
+                             "train_config": dataclasses.asdict(config)})
+            plot_curves(log_path, out / "curves.png")
+    (out / "best.json").write_text(json.dumps(best, indent=2) + "\n")
+    return best
+
+
+def _append(path: Path, row: dict[str, Any]) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(row) + "\n")

@@ -1,0 +1,109 @@
+"""`coperc train` and `coperc eval` on a tiny generated dataset: files, resume, clear errors."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import pytest
+import yaml
+
+from coperc.cli import main
+from coperc.models.checkpoint import load
+from coperc.train import TrainConfigError, learning_rate, load_train_config
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbone_widths": [8, 8, 16, 16],
+              "embed_dim": 16, "heads": 2, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
+              "head_channels": 8}
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
+    doc["env"]["config"]["controlled_vehicles"] = 2
+    doc["cavs"]["count"] = 2
+    doc["cameras"].update(width=64, height=48)
+    doc["bev"] = {"cells": 32, "resolution": 2.0}
+    scenario = root / "tiny.yaml"
+    scenario.write_text(yaml.safe_dump(doc))
+    for split, frames in (("train", 3), ("validate", 1), ("test", 1)):
+        assert main(["dataset", str(scenario), "--frames", str(frames), "--out", str(root / "ds"),
+                     "--split", split]) == 0
+    return root / "ds"
+
+
+def _config(tmp_path: Path, **overrides) -> Path:
+    doc = {"kind": "tvb", "preset": "tvb", "model": TINY_MODEL, "steps": 3, "batch_size": 2,
+           "val_every": 2, "warmup_steps": 1, "threads": 1, **overrides}
+    path = tmp_path / "train.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(_config(tmp_path)), "--data", str(tiny_data), "--out", str(out)]) == 0
+    rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows if r["split"] == "validate"] == [2, 3]
+    assert cv2.imread(str(out / "curves.png")) is not None
+    best = load(out / "best.pt")
+    assert best.kind == "tvb" and best.config.bev_height == 32 and "optimizer" not in best.extra
+    assert load(out / "last.pt").extra["step"] == 3
+
+    longer = _config(tmp_path, steps=5)
+    assert main(["train", "--config", str(longer), "--data", str(tiny_data), "--out", str(out), "--resume"]) == 0
+    assert load(out / "last.pt").extra["step"] == 5
+    steps = [json.loads(line)["step"] for line in (out / "log.jsonl").read_text().splitlines()]
+    assert steps[-1] == 5 and 3 in steps  # the log goes on, it does not restart
+
+    report = tmp_path / "eval.json"
+    pictures = tmp_path / "pictures"
+    assert main(["eval", str(out / "best.pt"), "--data", str(tiny_data), "--samples", "3", "--json", str(report),
+                 "--pictures", str(pictures), "--pictures-count", "1"]) == 0
+    figures = json.loads(report.read_text())["models"][str(out / "best.pt")]
+    assert set(figures["iou_opv2v"]) == {"vehicle", "drivable", "lane"} and 0.0 <= figures["ece"] <= 1.0
+    assert "ged2" in figures
+    assert len(list(pictures.glob("*.png"))) == 1
+
+
+def test_resume_with_another_model_is_refused(tiny_data, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(_config(tmp_path, steps=1, val_every=1)), "--data", str(tiny_data),
+                 "--out", str(out)]) == 0
+    other = _config(tmp_path, steps=2, model={**TINY_MODEL, "latent_dim": 3})
+    assert main(["train", "--config", str(other), "--data", str(tiny_data), "--out", str(out), "--resume"]) == 2
+    assert "different model" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("doc, message", [
+    ({"stepz": 3}, "unknown key"),
+    ({"steps": "many"}, "steps: expected int"),
+    ({"preset": "huge"}, "preset: expected one of"),
+    ({"kind": "gan"}, "kind: expected one of"),
+    ({"batch_size": 0}, "batch_size: expected at least 1"),
+    ({"model": {"flow_steps": 99}}, "model: ModelConfig.flow_steps"),
+    ({"lr": True}, "lr: expected float"),
+])
+def test_bad_training_configs_name_the_problem(tmp_path, doc, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    with pytest.raises(TrainConfigError, match=message):
+        load_train_config(path)
+
+
+def test_missing_files_are_clear_errors(tmp_path, capsys):
+    assert main(["train", "--config", str(tmp_path / "nope.yaml"), "--data", str(tmp_path), "--out", str(tmp_path)]) == 2
+    assert "no such training config" in capsys.readouterr().err
+    assert main(["eval", str(tmp_path / "missing.pt"), "--data", str(tmp_path)]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
+
+
+def test_learning_rate_warms_up_then_decays():
+    config = load_train_config(ROOT / "configs" / "tvb.yaml")
+    rates = [learning_rate(config, s) for s in range(config.steps)]
+    assert rates[0] < rates[config.warmup_steps - 1] == pytest.approx(config.lr)
+    assert rates[-1] == pytest.approx(0.1 * config.lr, rel=0.01)
+    assert all(a >= b for a, b in zip(rates[config.warmup_steps:], rates[config.warmup_steps + 1:]))
