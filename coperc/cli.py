@@ -7,6 +7,7 @@ only bugs show a traceback.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
 
@@ -82,6 +83,143 @@ def cmd_show(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train TVB or the CVT baseline on an OPV2V-layout dataset."""
+    from coperc.data.opv2v import DatasetError
+    from coperc.models.checkpoint import CheckpointError
+    from coperc.train import TrainConfigError, load_train_config, train
+
+    device = _device(args.device)
+    try:
+        config = load_train_config(args.config)
+        best = train(config, args.data, args.out, resume=args.resume, device=device)
+    except (TrainConfigError, DatasetError, CheckpointError) as exc:
+        raise UserError(str(exc)) from None
+    iou = best.get("iou_cvt", {})
+    print(f"best validation step {best.get('step')}: IoU " + ", ".join(
+        f"{k} {v:.3f}" for k, v in iou.items() if v is not None) + f"; weights in {Path(args.out) / 'best.pt'}")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Score a checkpoint on a split; optionally write JSON and BEV pictures."""
+    import json
+
+    import torch
+
+    from coperc.data.memory import SplitInMemory
+    from coperc.data.opv2v import DatasetError
+    from coperc.eval.evaluate import bev_panel, evaluate, predict
+    from coperc.eval.pictures import save_png
+    from coperc.models.checkpoint import CheckpointError, load
+
+    device = _device(args.device)
+    try:
+        models = [load(args.checkpoint, map_location=device)]
+        if args.baseline:
+            models.append(load(args.baseline, map_location=device))
+        split = SplitInMemory.load(args.data, args.split, limit=args.limit)
+    except (DatasetError, CheckpointError) as exc:
+        raise UserError(str(exc)) from None
+    grid = tuple(split.bev.shape[-2:])
+    for ckpt, path in zip(models, [args.checkpoint, args.baseline]):
+        if grid != (ckpt.config.bev_height, ckpt.config.bev_width):
+            raise UserError(f"{path}: predicts {ckpt.config.bev_height}x{ckpt.config.bev_width} BEV cells, "
+                            f"{args.data}/{args.split} has {grid[0]}x{grid[1]}")
+    report = {"data": str(args.data), "split": args.split, "samples": args.samples, "models": {}}
+    for ckpt, path in zip(models, [args.checkpoint, args.baseline]):
+        figures = evaluate(ckpt.model, split, samples=args.samples, seed=args.seed, device=device,
+                           label_text=f"eval {ckpt.kind}")
+        report["models"][str(path)] = {"kind": ckpt.kind, **figures}
+        iou = figures["iou_cvt"]
+        print(f"{path} ({ckpt.kind}): IoU accumulated " + ", ".join(
+            f"{k} {v:.3f}" for k, v in iou.items() if v is not None)
+              + f"; per-frame " + ", ".join(f"{k} {v:.3f}" for k, v in figures["iou_opv2v"].items() if v is not None)
+              + f"; ECE {figures['ece']:.4f}" + (f"; GED2 {figures['ged2']:.3f}" if "ged2" in figures else ""))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.pictures:
+        generator = torch.Generator(device=device).manual_seed(args.seed)
+        picks = torch.linspace(0, len(split) - 1, min(args.pictures_count, len(split))).round().long()
+        for index in picks.tolist():
+            batch = split.batch(torch.tensor([index]), device)
+            panels, uncertainty = [], None
+            for ckpt in reversed(models):  # the baseline first, as in the paper's figures
+                pred = predict(ckpt.model, batch, args.samples, generator)
+                if ckpt.kind == "tvb":
+                    panels += [(f"TVB candidate {n}", pred["candidates"][0, n].cpu().numpy())
+                               for n in range(min(3, pred["candidates"].shape[1]))]
+                    uncertainty = pred["uncertainty"][0].cpu().numpy()
+                panels.append((f"{ckpt.kind.upper()} fused" if ckpt.kind == "tvb" else "CVT",
+                               pred["fused"][0].cpu().numpy()))
+            name = split.names[index].replace("/", "_")
+            save_png(Path(args.pictures) / f"{name}.png", bev_panel(batch["bev"][0].cpu().numpy(), panels, uncertainty))
+        print(f"wrote {len(picks)} pictures to {args.pictures}")
+    return 0
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    """Run a scenario end to end: world, vehicles and ego as processes on a Zenoh bus; write the report."""
+    import dataclasses
+    import time
+
+    from coperc.comm.bus import BusError
+    from coperc.models.checkpoint import CheckpointError
+    from coperc.progress import ProgressBar
+    from coperc.runtime.run import RunError, run
+
+    scn = _load(args.scenario)
+    if args.seed is not None:
+        scn = dataclasses.replace(scn, seed=args.seed)
+    signal.signal(signal.SIGTERM, _interrupt)  # a terminated `coperc run` stops its agents too
+    out = Path(args.out) if args.out else Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
+    bar = ProgressBar(args.frames, f"run {scn.name}", unit="frames")
+    try:
+        report = run(scn, args.scenario, out, args.frames, connect=args.connect, on_progress=lambda d, t: bar.update(d))
+    except (RunError, CheckpointError, BusError) as exc:
+        raise UserError(str(exc)) from None
+    finally:
+        bar.close()
+    print(f"report: {report}")
+    return 0
+
+
+def _interrupt(signum, frame) -> None:
+    raise KeyboardInterrupt
+
+
+def cmd_agent(args: argparse.Namespace) -> int:
+    """Start one agent by hand (several machines: see the README)."""
+    import importlib
+
+    module = importlib.import_module(f"agents.{args.role}")
+    return module.main(args.agent_args)
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    """Benchmarks that print figures (never part of the tests)."""
+    import json
+
+    from coperc.bench import bench_model, format_table
+
+    result = bench_model(repeats=args.repeats, threads=args.threads)
+    print(format_table(result))
+    if args.json:
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def _device(name: str) -> str:
+    import torch
+
+    if name == "cuda" and not torch.cuda.is_available():
+        raise UserError("--device cuda: no CUDA device is available to torch here")
+    return name
+
+
 def _positive(text: str) -> int:
     value = int(text)
     if value < 1:
@@ -135,6 +273,67 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frame", type=_non_negative, default=30, help="frame index (default 30)")
     p.add_argument("--out", default="show.png", help="PNG file to write (default show.png)")
     p.set_defaults(run=cmd_show)
+
+    p = sub.add_parser("train", help="train TVB or the CVT baseline on an OPV2V-layout dataset",
+                       description="Train the model a training config (configs/*.yaml) describes on "
+                                   "DATA/train, validating on DATA/validate. OUT gets log.jsonl, "
+                                   "curves.png, last.pt (for --resume) and best.pt (weights to ship).")
+    p.add_argument("--config", required=True, help="training config YAML (see configs/)")
+    p.add_argument("--data", required=True, help="dataset root with train/ and validate/ splits")
+    p.add_argument("--out", required=True, help="output folder for logs and checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train (default cpu)")
+    p.set_defaults(run=cmd_train)
+
+    p = sub.add_parser("eval", help="score a checkpoint: IoU (per frame and accumulated), ECE, GED^2",
+                       description="Score CHECKPOINT on DATA/SPLIT: per-class IoU at threshold 0.5 "
+                                   "both OPV2V-style (per frame, averaged) and CVT-style (accumulated "
+                                   "over the split), expected calibration error, and candidate "
+                                   "diversity (GED^2) for TVB.")
+    p.add_argument("checkpoint", metavar="CHECKPOINT", help="a .pt file written by coperc train")
+    p.add_argument("--data", required=True, help="dataset root")
+    p.add_argument("--split", default="test", help="split to score (default test)")
+    p.add_argument("--samples", type=_positive, default=None,
+                   help="TVB candidates per frame (default: the checkpoint's config, 30)")
+    p.add_argument("--baseline", default=None, help="a CVT checkpoint scored beside it and drawn in the pictures")
+    p.add_argument("--json", default=None, help="write every figure to this JSON file")
+    p.add_argument("--pictures", default=None, help="folder for BEV pictures (ground truth, CVT, candidates, fused, uncertainty)")
+    p.add_argument("--pictures-count", type=_positive, default=6, help="how many samples to draw (default 6)")
+    p.add_argument("--limit", type=_positive, default=None, help="score only the first LIMIT samples")
+    p.add_argument("--seed", type=_non_negative, default=0, help="seed of the latent draws (default 0)")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default cpu)")
+    p.set_defaults(run=cmd_eval)
+
+    p = sub.add_parser("run", help="the main job: vehicles as processes on a Zenoh bus, fusion, report",
+                       description="Run SCENARIO: a world process steps the traffic, one process per CAV "
+                                   "renders its cameras and runs its TVB, and an ego process fuses what "
+                                   "arrives with every strategy under every link setting of the scenario "
+                                   "and scores it. Writes OUT/report.md, results.json, results.csv, "
+                                   "plots/ and pictures/.")
+    p.add_argument("scenario", metavar="SCENARIO", help="scenario YAML file")
+    p.add_argument("--out", default=None, help="run folder (default runs/<scenario>-<time>)")
+    p.add_argument("--frames", type=_positive, default=60, help="frames to simulate (default 60)")
+    p.add_argument("--seed", type=_non_negative, default=None, help="override the scenario's seed")
+    p.add_argument("--connect", default=None, metavar="ENDPOINT",
+                   help="join a Zenoh router at ENDPOINT (tcp/HOST:PORT) instead of the embedded loopback bus")
+    p.set_defaults(run=cmd_run)
+
+    p = sub.add_parser("agent", help="start one agent (world, vehicle or ego) by hand",
+                       description="Start one agent of a run, e.g. on another machine joined through a "
+                                   "Zenoh router. `coperc agent ROLE --help` lists its options.",
+                       add_help=True)
+    p.add_argument("role", choices=("world", "vehicle", "ego"), help="which agent")
+    p.add_argument("agent_args", nargs=argparse.REMAINDER, help="the agent's own arguments")
+    p.set_defaults(run=cmd_agent)
+
+    p = sub.add_parser("bench", help="print performance figures (model latency and parameters)",
+                       description="CPU inference latency and parameter counts of the CVT baseline and TVB "
+                                   "for several K and N, measured in one run, as ratios.")
+    p.add_argument("what", choices=("model",), help="what to measure")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.add_argument("--repeats", type=_positive, default=7, help="timed rounds (default 7)")
+    p.add_argument("--threads", type=_positive, default=1, help="torch threads (default 1)")
+    p.set_defaults(run=cmd_bench)
     return parser
 
 

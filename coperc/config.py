@@ -34,7 +34,7 @@ def _spec(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: fl
 
 LineupKind = Literal["controlled", "nearest"]
 Lighting = Literal["day", "dusk", "night"]
-FusionName = Literal["ego_only", "mean", "max", "baf", "attention",
+FusionName = Literal["ego", "mean", "max", "baf", "attention",
                      "fcooper", "attfuse", "v2vnet", "disconet"]
 
 
@@ -147,14 +147,16 @@ class FusionSection:
     """Fusion strategies evaluated at the ego."""
 
     strategies: tuple[FusionName, ...] = _spec(
-        factory=lambda: ("ego_only", "mean", "max", "baf", "attention"))
+        factory=lambda: ("ego", "mean", "max", "baf", "attention"))
+    payload: Literal["confidence", "candidates"] = _spec(
+        "confidence", doc="what vehicles send: their fused map, or their BEV candidates")
 
 
 @dataclass(frozen=True)
 class ModelSection:
     """Which trained TVB checkpoint the vehicles run; relative paths are from the scenario file."""
 
-    checkpoint: Path | None = _spec(None, doc="a file that must exist")
+    checkpoint: Path | None = _spec(None, doc="a file that must exist (null: the TVB weights shipped in coperc/weights)")
     samples: int = _spec(30, lo=1, hi=1000, doc="BEV candidates per frame")
 
 

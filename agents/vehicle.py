@@ -1,0 +1,74 @@
+"""Vehicle agent: one CAV slot. Renders its cameras from each world frame, runs its own TVB, and
+publishes one payload per bandwidth level plus a report of what it sent."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import time
+
+from coperc.comm.bus import Bus, BusError, keys
+from coperc.config import load_scenario
+from coperc.models.checkpoint import CheckpointError, load
+from coperc.runtime import protocol
+from coperc.runtime.vehicle import VehicleNode
+from coperc.sim.state import StateError, decode_frame
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coperc agent vehicle", description=__doc__.splitlines()[0])
+    protocol.add_common_arguments(parser)
+    parser.add_argument("--slot", type=int, required=True, help="which CAV of the scenario (0 = the first)")
+    parser.add_argument("--checkpoint", required=True, help="TVB checkpoint this vehicle runs")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    protocol.limit_threads(args.threads)
+    scn = load_scenario(args.scenario)
+    if args.seed is not None:
+        scn = dataclasses.replace(scn, seed=args.seed)
+    node = VehicleNode(scn, load(args.checkpoint), args.run, args.slot, is_ego=args.slot == scn.cavs.ego)
+    with Bus(protocol.bus_config(args)) as bus:
+        frames = bus.subscribe(keys.world(args.run), maxsize=protocol.PIPELINE_DEPTH + 8, on_full="drop_newest")
+        ended = bus.subscribe(protocol.end_key(args.run), maxsize=4)
+        bus.declare_liveliness("vehicle", args.slot)
+        report_key = protocol.vehicle_report_key(args.run, args.slot)
+        done, bad = -1, 0
+        while done < args.frames - 1:
+            item = frames.get(timeout=1.0)
+            if item is None:
+                if ended.drain() or ("world", "0") not in bus.alive_agents("world"):
+                    break
+                continue
+            try:
+                frame = decode_frame(item.payload)
+            except StateError as exc:
+                bad += 1
+                print(f"vehicle {args.slot}: dropped a world message: {exc}", file=sys.stderr)
+                continue
+            out = node.step(frame)
+            report = {"frame": frame.index, "slot": args.slot, "cav": None, "messages": 0, "bad_world": bad}
+            if out is not None:
+                t0 = time.perf_counter()
+                for kind, level, data in out.messages:
+                    bus.put(protocol.payload_key(args.run, out.cav_id, kind, level), data)
+                out.timing_ms["bus_ms"] = 1e3 * (time.perf_counter() - t0)
+                report.update(cav=out.cav_id, messages=len(out.messages), choices=out.choices, timing_ms=out.timing_ms)
+            bus.put(report_key, protocol.dump(report))
+            done = frame.index
+        # Stay until the ego has finished: leaving now would look like a lost vehicle to it.
+        deadline = time.monotonic() + protocol.FRAME_TIMEOUT_S
+        while ("ego", "0") in bus.alive_agents("ego") and time.monotonic() < deadline:
+            time.sleep(0.2)
+    return 0
+
+
+if __name__ == "__main__":
+    try:
+        sys.exit(main())
+    except (BusError, CheckpointError) as exc:
+        print(f"vehicle: {exc}", file=sys.stderr)
+        sys.exit(2)

@@ -1,0 +1,208 @@
+"""The ego's side of a run: simulated links, warping, every fusion strategy, and the scores.
+
+Per frame the ego gets its own candidates and fused map (on-board, exact) and, from every peer,
+one message per bandwidth level. For each link setting of the sweep it passes the peer's message
+of that setting's level through that setting's `Channel` (latency, jitter, transmission time,
+loss, range, pose noise: simulated time, seeded), then fuses at the frame's deadline with the
+newest message of each peer that has arrived by then, warped from the sender's pose at capture
+into the ego's pose now. A message that arrives after the next frame has started is late: it is
+used at a later frame (misplaced, as on the road) or superseded.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from coperc.comm.channel import Channel, ChannelConfig
+from coperc.comm.wire import Message
+from coperc.config import Scenario
+from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
+from coperc.eval.metrics import IoUAccumulator
+from coperc.fusion import AgentMaps, FusionInput, FusionStrategy
+from coperc.geometry import BevGrid, pose_matrix
+from coperc.models.config import NUM_CLASSES
+from coperc.runtime.vehicle import bandwidth_levels, level_name
+from coperc.sim.bev import bev_ground_truth
+from coperc.sim.world import WorldFrame
+
+MAX_AGE_S = 1.0  # older messages are not fused: a second-old map is more wrong than useful
+
+
+@dataclass(frozen=True)
+class LinkSetting:
+    """One point of the sweep: a bandwidth level with one latency and one loss rate."""
+
+    id: str
+    sweep: str
+    bandwidth_mbps: float | None
+    latency_ms: float
+    loss: float
+    level: int
+
+    def as_dict(self) -> dict[str, object]:
+        """The setting's fields for results.json."""
+        return {"id": self.id, "sweep": self.sweep, "bandwidth_mbps": self.bandwidth_mbps,
+                "latency_ms": self.latency_ms, "loss": self.loss}
+
+
+def link_settings(scenario: Scenario) -> list[LinkSetting]:
+    """The sweep: every bandwidth at the first latency and loss; every latency and every loss
+    at unlimited bandwidth (with the first value of the other)."""
+    comm = scenario.comm
+    levels = bandwidth_levels(scenario)
+    base_latency, base_loss = comm.latency_ms[0], comm.loss[0]
+    out = [LinkSetting(f"bw={'inf' if bw is None else f'{bw:g}'}", "bandwidth", bw, base_latency, base_loss,
+                       levels.index(bw)) for bw in comm.bandwidth_mbps]
+    out += [LinkSetting(f"lat={lat:g}", "latency", None, lat, base_loss, levels.index(None))
+            for lat in comm.latency_ms]
+    out += [LinkSetting(f"loss={loss:g}", "loss", None, base_latency, loss, levels.index(None))
+            for loss in comm.loss]
+    return out
+
+
+@dataclass
+class _InFlight:
+    """A peer's message as it travels one setting's link."""
+
+    arrival: float
+    message: Message
+    pose: tuple[float, float, float]   # the pose it carries, after the link's pose noise
+
+
+@dataclass
+class _LinkStats:
+    sent: int = 0
+    not_sent: int = 0
+    delivered: int = 0
+    late: int = 0
+    lost: int = 0
+    out_of_range: int = 0
+    wire_bytes: int = 0
+    codecs: Counter = field(default_factory=Counter)
+
+
+class EgoNode:
+    """Fuses and scores every strategy under every link setting, frame after frame."""
+
+    def __init__(self, scenario: Scenario, strategies: list[FusionStrategy], seed: int) -> None:
+        self.scenario = scenario
+        self.strategies = strategies
+        self.grid = BevGrid(scenario.bev.cells, scenario.bev.cells, scenario.bev.resolution)
+        self.settings = link_settings(scenario)
+        self.dt = 1.0 / scenario.frame_rate
+        comm = scenario.comm
+        self.channels = {s.id: Channel(ChannelConfig(
+            latency_ms=s.latency_ms, jitter_ms=comm.jitter_ms, bandwidth_mbps=s.bandwidth_mbps, loss=s.loss,
+            burst_length=comm.burst_length, range_m=comm.range_m, pose_noise=comm.pose_noise.enabled,
+            sigma_xy_m=comm.pose_noise.sigma_xy_m, sigma_yaw_deg=comm.pose_noise.sigma_yaw_deg), seed)
+            for s in self.settings}
+        self.in_flight: dict[str, dict[int, list[_InFlight]]] = {s.id: {} for s in self.settings}
+        self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
+        self.links = {s.id: _LinkStats() for s in self.settings}
+        self.frames = 0
+        self.timing_ms: Counter = Counter()
+
+    @torch.inference_mode()
+    def step(self, frame: WorldFrame, ego_cav: int, own_candidates: np.ndarray, own_fused: np.ndarray,
+             received: dict[int, dict[str, Message]]) -> dict[str, dict[str, np.ndarray]]:
+        """Fuse and score one frame; returns fused probabilities per setting and strategy.
+
+        received: peer vehicle id -> level name -> its message captured at this frame.
+        """
+        t0 = time.perf_counter()
+        ego = frame.vehicle(ego_cav)
+        ego_pose = ego.pose()
+        target = bev_ground_truth(frame.road, [v for v in frame.vehicles if v.vehicle_id != ego_cav],
+                                  ego_pose, self.grid)
+        inputs_base = dict(ego=torch.from_numpy(own_candidates), ego_fused=torch.from_numpy(own_fused))
+        deadline = frame.time + self.dt
+        warped: dict[tuple[int, int, tuple[float, float, float]], AgentMaps] = {}
+        out: dict[str, dict[str, np.ndarray]] = {}
+        fused_by_inputs: dict[tuple, dict[str, np.ndarray]] = {}
+        fuse_s = 0.0
+        for setting in self.settings:
+            self._transmit(setting, frame, ego_cav, ego, received)
+            agents, used = [], []
+            for sender, flights in self.in_flight[setting.id].items():
+                arrived = [f for f in flights if f.arrival < deadline]
+                if not arrived:
+                    continue
+                newest = max(arrived, key=lambda f: f.message.capture_time)
+                # Keep the newest arrived and everything still in the air.
+                self.in_flight[setting.id][sender] = [f for f in flights if f.arrival >= deadline or f is newest]
+                if frame.time - newest.message.capture_time > MAX_AGE_S:
+                    continue
+                key = (sender, id(newest.message), newest.pose)
+                if key not in warped:
+                    msg = newest.message
+                    warped[key] = AgentMaps.from_message(torch.from_numpy(msg.array), pose_matrix(*newest.pose),
+                                                         ego_pose, self.grid)
+                agents.append(warped[key])
+                used.append(key)
+            t1 = time.perf_counter()
+            # Settings that deliver the same messages (e.g. every lossless, on-time link) fuse once.
+            signature = tuple(sorted(used))
+            if signature not in fused_by_inputs:
+                inputs = FusionInput(agents=agents, **inputs_base)
+                fused_by_inputs[signature] = {s.name: s.fuse(inputs).numpy() for s in self.strategies}
+            out[setting.id] = fused_by_inputs[signature]
+            for name, fused in out[setting.id].items():
+                self.scores[(setting.id, name)].add(fused, target)
+            fuse_s += time.perf_counter() - t1
+        self.frames += 1
+        self.timing_ms["fuse_ms"] += 1e3 * fuse_s
+        self.timing_ms["score_ms"] += 1e3 * (time.perf_counter() - t0 - fuse_s)
+        out["_target"] = {"target": target.astype(np.float32)}
+        return out
+
+    def _transmit(self, setting: LinkSetting, frame: WorldFrame, ego_cav: int, ego, received) -> None:
+        channel, stats = self.channels[setting.id], self.links[setting.id]
+        for sender in sorted(received):
+            msg = received[sender].get(level_name(setting.level))
+            if msg is None:
+                stats.not_sent += 1
+                continue
+            distance = math.hypot(msg.pose[0] - ego.x, msg.pose[1] - ego.y)
+            delivery = channel.transmit(sender, ego_cav, msg.capture_time, msg.wire_bytes, distance)
+            stats.sent += 1
+            stats.wire_bytes += msg.wire_bytes
+            stats.codecs[str(msg.codec)] += 1
+            if delivery.reason == "out_of_range":
+                stats.out_of_range += 1
+                continue
+            if delivery.lost:
+                stats.lost += 1
+                continue
+            stats.delivered += 1
+            if delivery.arrival_time >= msg.capture_time + self.dt:
+                stats.late += 1
+            pose = channel.noisy_pose(sender, msg.pose)
+            self.in_flight[setting.id].setdefault(sender, []).append(_InFlight(delivery.arrival_time, msg, pose))
+
+    def results(self) -> list[dict[str, object]]:
+        """One row per (setting, strategy) in the results.json schema."""
+        rows = []
+        for setting in self.settings:
+            stats = self.links[setting.id]
+            for strategy in self.strategies:
+                acc = self.scores[(setting.id, strategy.name)]
+                opv2v, cvt = acc.opv2v(), acc.cvt()
+                sends = strategy.name != "ego"
+                rows.append({
+                    "setting": setting.id, "strategy": strategy.name,
+                    "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
+                    "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
+                    "mean_iou": finite_or_none(np.nanmean(opv2v)) if np.isfinite(opv2v).any() else None,
+                    "bytes_per_frame": (stats.wire_bytes / stats.sent if stats.sent else 0.0) if sends else None,
+                    "codec": stats.codecs.most_common(1)[0][0] if sends and stats.codecs else None,
+                    "codecs": dict(stats.codecs) if sends else {},
+                    "delivered": stats.delivered, "late": stats.late, "lost": stats.lost,
+                    "out_of_range": stats.out_of_range, "not_sent": stats.not_sent,
+                })
+        return rows

@@ -1,0 +1,167 @@
+"""`coperc run`: check everything, start the world, one vehicle per CAV and the ego as separate
+processes on one Zenoh bus, show progress, and stop every process it started, whatever happens.
+
+Each agent is `python -m agents.<role> ...`, exactly what `coperc agent <role> ...` runs by
+hand: a fresh interpreter (spawned, never forked), its own torch threads, its own bus session.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from coperc.comm.bus import Bus, BusConfig, free_port
+from coperc.config import Scenario
+from coperc.models.baf import BevAttentionFusion
+from coperc.models.checkpoint import load
+from coperc.runtime import protocol
+
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "tvb.pt"
+
+
+class RunError(RuntimeError):
+    """The run could not start or could not complete; the message says why."""
+
+
+@dataclass
+class Agent:
+    """A started agent process and where its output goes."""
+
+    name: str
+    process: subprocess.Popen
+    log: Path
+
+
+def checkpoint_of(scenario: Scenario) -> Path:
+    """The TVB checkpoint a scenario runs: its own, or the weights shipped with coperc."""
+    return Path(scenario.model.checkpoint) if scenario.model.checkpoint else DEFAULT_CHECKPOINT
+
+
+def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None:
+    """Every problem that can be seen before a process starts: the checkpoint, its grid, the bus."""
+    loaded = load(checkpoint)   # CheckpointError names the file
+    cfg = loaded.config
+    if loaded.kind != "tvb":
+        raise RunError(f"{checkpoint}: vehicles run TVB, this checkpoint holds a {loaded.kind} model")
+    if (cfg.bev_height, cfg.bev_width, cfg.bev_resolution) != (scenario.bev.cells, scenario.bev.cells,
+                                                                scenario.bev.resolution):
+        raise RunError(f"{checkpoint}: predicts a {cfg.bev_height}x{cfg.bev_width} grid at {cfg.bev_resolution} m, "
+                       f"the scenario's bev section asks for {scenario.bev.cells}x{scenario.bev.cells} at "
+                       f"{scenario.bev.resolution} m")
+    if "baf" in scenario.fusion.strategies and not isinstance(loaded.model.fusion, BevAttentionFusion):
+        raise RunError(f"{checkpoint}: fusion strategy 'baf' needs a TVB trained with BAF (use_baf)")
+    if connect:
+        host, _, port = connect.removeprefix("tcp/").rpartition(":")
+        try:
+            socket.create_connection((host, int(port)), timeout=3).close()
+        except (OSError, ValueError) as err:
+            raise RunError(f"--connect {connect}: nothing answers there ({err})") from None
+
+
+def _spawn(name: str, module: str, argv: list[str], logs: Path) -> Agent:
+    log = logs / f"{name}.log"
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    with log.open("w") as handle:
+        process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=handle, stderr=subprocess.STDOUT,
+                                   env=env, start_new_session=True)
+    return Agent(name, process, log)
+
+
+def stop_all(agents: list[Agent], grace_s: float = 5.0) -> None:
+    """Terminate every agent still running: SIGTERM, then SIGKILL after `grace_s`."""
+    for agent in agents:
+        if agent.process.poll() is None:
+            agent.process.terminate()
+    deadline = time.monotonic() + grace_s
+    for agent in agents:
+        try:
+            agent.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            agent.process.kill()
+            agent.process.wait()
+
+
+def _tail(path: Path, lines: int = 15) -> str:
+    text = path.read_text(errors="replace").splitlines() if path.exists() else []
+    return "\n".join("    " + line for line in text[-lines:])
+
+
+def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect: str | None = None,
+        on_progress: Callable[[int, int], None] | None = None, run_id: str | None = None,
+        port: int | None = None) -> Path:
+    """Run the scenario for `frames` frames; returns the report's path (RunError if it failed).
+
+    `on_progress(frame, frames)` is called as the ego finishes frames. `run_id` and `port` (of
+    the embedded hub on loopback) are chosen freshly unless given.
+    """
+    checkpoint = checkpoint_of(scenario)
+    preflight(scenario, checkpoint, connect)
+    run_id = run_id or secrets.token_hex(4)
+    if connect:
+        world_where, member_where = ["--connect", connect, "--client"], ["--connect", connect, "--client"]
+        watcher = BusConfig.joining(run_id, connect)
+    else:
+        port = port or free_port()
+        try:
+            socket.create_server(("127.0.0.1", port)).close()
+        except OSError as err:
+            raise RunError(f"port {port} on 127.0.0.1 is not free for the bus ({err})") from None
+        hub = BusConfig.hub(run_id, port=port)
+        world_where, member_where = ["--listen", hub.hub_endpoint], ["--connect", hub.hub_endpoint]
+        watcher = BusConfig.member(run_id, hub.hub_endpoint)
+    out.mkdir(parents=True, exist_ok=True)
+    logs = out / "logs"
+    logs.mkdir(exist_ok=True)
+    common = [scenario_path, "--run", run_id, "--frames", str(frames), "--seed", str(scenario.seed)]
+    agents: list[Agent] = []
+    interrupted = False
+    try:
+        agents.append(_spawn("world", "agents.world", common + world_where, logs))
+        time.sleep(0.2)  # let the hub bind before the others dial it (they retry anyway)
+        for slot in range(scenario.cavs.count):
+            agents.append(_spawn(f"vehicle{slot}", "agents.vehicle",
+                                 common + member_where + ["--slot", str(slot), "--checkpoint", str(checkpoint)], logs))
+        ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out)],
+                     logs)
+        agents.append(ego)
+        _watch(watcher, run_id, agents, ego, frames, on_progress)
+    except KeyboardInterrupt:
+        interrupted = True
+        raise
+    finally:
+        stop_all(agents)
+        if interrupted:
+            print(f"coperc: interrupted; stopped {len(agents)} agents (logs in {logs})", file=sys.stderr)
+    report = out / "report.md"
+    if not report.exists():
+        raise RunError(f"the ego finished without writing {report}; see {ego.log}")
+    return report
+
+
+def _watch(config: BusConfig, run_id: str, agents: list[Agent], ego: Agent, frames: int, on_progress) -> None:
+    """Follow the ego's progress until it exits; fail fast if the world or the ego dies."""
+    with Bus(config) as bus:
+        progress = bus.subscribe(protocol.progress_key(run_id), maxsize=1024, on_full="drop_oldest")
+        done = -1
+        while ego.process.poll() is None:
+            for item in progress.drain():
+                try:
+                    done = max(done, int(protocol.load(item.payload, ("frame",))["frame"]))
+                except protocol.ProtocolError:
+                    continue
+                if on_progress:
+                    on_progress(min(done + 1, frames), frames)
+            world = agents[0]
+            if world.process.poll() not in (None, 0):
+                raise RunError(f"the world agent failed (exit {world.process.returncode}):\n{_tail(world.log)}")
+            time.sleep(0.05)
+    if ego.process.returncode != 0:
+        others = "".join(f"\n  {a.name}: exit {a.process.poll()}, log {a.log}" for a in agents if a is not ego)
+        raise RunError(f"the ego agent failed (exit {ego.process.returncode}):\n{_tail(ego.log)}{others}")

@@ -1,0 +1,118 @@
+"""What one connected vehicle does each frame: render its cameras, run its TVB, encode payloads.
+
+The vehicle computes once per frame and encodes once per bandwidth level of the sweep: for each
+level the link budget picks the most faithful representation that fits (`comm.budget`), and
+each level's message is published under its own key. The ego's own vehicle also sends its
+candidates and fused map at full precision on the `own` level (the on-board link, outside the
+simulated channel).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from coperc.comm.budget import bytes_per_frame, choose_representation
+from coperc.comm.codecs import CodecSpec, ValueCodec, encode
+from coperc.comm.wire import PayloadKind, encode_message
+from coperc.config import Scenario
+from coperc.geometry import yaw_of
+from coperc.models.checkpoint import Checkpoint
+from coperc.sim.camera import CameraRig
+from coperc.sim.render import Renderer
+from coperc.sim.world import WorldFrame
+
+OWN_LEVEL = "own"
+_OWN_CODEC = CodecSpec(ValueCodec.FLOAT16)
+
+
+def bandwidth_levels(scenario: Scenario) -> list[float | None]:
+    """The distinct link bandwidths (Mbps, None: unlimited) a run evaluates, in scenario order."""
+    levels: list[float | None] = []
+    for bw in (*scenario.comm.bandwidth_mbps, None):
+        if bw not in levels:
+            levels.append(bw)
+    return levels
+
+
+def level_name(index: int) -> str:
+    """The key suffix of bandwidth level `index`."""
+    return f"L{index}"
+
+
+@dataclass
+class Outgoing:
+    """The messages of one vehicle at one frame and what was chosen for each level."""
+
+    frame: int
+    cav_id: int
+    messages: list[tuple[PayloadKind, str, bytes]] = field(default_factory=list)  # (kind, level, wire bytes)
+    choices: dict[str, dict[str, object]] = field(default_factory=dict)
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+
+class VehicleNode:
+    """One CAV slot of a scenario: its camera rig, renderer and TVB model."""
+
+    def __init__(self, scenario: Scenario, model: Checkpoint, run_id: str, slot: int, is_ego: bool) -> None:
+        self.scenario, self.run_id, self.slot, self.is_ego = scenario, run_id, slot, is_ego
+        self.model = model.model.eval()
+        self.rig = CameraRig.from_config(scenario.cameras)
+        self.renderer = Renderer(self.rig, scenario.cameras.max_distance, scenario.seed)
+        self.kind = PayloadKind.CANDIDATES if scenario.fusion.payload == "candidates" else PayloadKind.CONFIDENCE
+        self.budgets = [bytes_per_frame(bw, scenario.frame_rate) for bw in bandwidth_levels(scenario)]
+        self.samples = scenario.model.samples
+        k = torch.from_numpy(self.rig.intrinsics).float()[None]
+        self._geometry = {"intrinsics": k, "cam_to_ego": torch.from_numpy(self.rig.cam_to_vehicle).float()[None]}
+
+    def cav_of(self, frame: WorldFrame) -> int | None:
+        """The vehicle this slot drives at `frame` (None when the scenario has fewer CAVs now)."""
+        return frame.cav_ids[self.slot] if self.slot < len(frame.cav_ids) else None
+
+    @torch.inference_mode()
+    def perceive(self, frame: WorldFrame, cav: int) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
+        """Candidate probabilities (N, 3, H, W) and fused probabilities (3, H, W), float32, + timing."""
+        t0 = time.perf_counter()
+        views = self.renderer.render(frame, cav)
+        t1 = time.perf_counter()
+        images = torch.from_numpy(views.images).permute(0, 3, 1, 2).float().div_(255.0)[None]
+        # Latent draws seeded by (scenario seed, frame, vehicle): a rerun gives the same candidates.
+        generator = torch.Generator().manual_seed((self.scenario.seed * 1_000_003 + frame.index) * 1_009 + cav)
+        out = self.model({"images": images, **self._geometry}, samples=self.samples, generator=generator)
+        candidates = torch.sigmoid(out["candidates"][0]).numpy()
+        fused = torch.sigmoid(out["fused"][0]).numpy()
+        t2 = time.perf_counter()
+        return candidates, fused, {"render_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)}
+
+    def step(self, frame: WorldFrame) -> Outgoing | None:
+        """Everything this vehicle publishes for `frame` (None if the slot has no vehicle now)."""
+        cav = self.cav_of(frame)
+        if cav is None:
+            return None
+        candidates, fused, timing = self.perceive(frame, cav)
+        me = frame.vehicle(cav)
+        pose = me.pose()
+        header = dict(run=self.run_id, sender=cav, frame=frame.index, capture_time=frame.time,
+                      pose=(float(pose[0, 3]), float(pose[1, 3]), float(yaw_of(pose))))
+        out = Outgoing(frame.index, cav, timing_ms=timing)
+        t0 = time.perf_counter()
+        if self.is_ego:
+            for kind, array in ((PayloadKind.CANDIDATES, candidates), (PayloadKind.CONFIDENCE, fused)):
+                body = encode(array, _OWN_CODEC)
+                out.messages.append((kind, OWN_LEVEL, encode_message(
+                    kind=kind, codec=_OWN_CODEC, shape=array.shape, body=body, **header)))
+        else:
+            array = candidates if self.kind == PayloadKind.CANDIDATES else fused
+            for index, budget in enumerate(self.budgets):
+                decision = choose_representation(array, self.kind, budget)
+                out.choices[level_name(index)] = {"codec": str(decision.codec) if decision.sent else None,
+                                                  "wire_bytes": decision.wire_bytes, "reason": decision.reason}
+                if decision.sent:
+                    message = encode_message(kind=self.kind, codec=decision.codec, shape=decision.shape,
+                                             body=decision.body, **header)
+                    out.messages.append((self.kind, level_name(index), message))
+        out.timing_ms["encode_ms"] = 1e3 * (time.perf_counter() - t0)
+        return out

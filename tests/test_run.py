@@ -1,0 +1,183 @@
+"""`coperc run` end to end: real agent processes on a real Zenoh bus, on a tiny scenario.
+
+The checkpoint is an untrained TVB of the tiny grid: these tests check the system (processes,
+bus, channel, fusion, scoring, report, faults), not what the model has learned.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import secrets
+import signal
+import struct
+import threading
+import time
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from coperc.comm.bus import Bus, BusConfig, free_port
+from coperc.comm.codecs import CodecSpec, ValueCodec, encode
+from coperc.comm.wire import PayloadKind, encode_message
+from coperc.config import load_scenario
+from coperc.models.checkpoint import build_model, save
+from coperc.models.config import PRESETS
+from coperc.runtime import protocol
+from coperc.runtime.ego import link_settings
+from coperc.runtime.run import RunError, run
+from coperc.sim.state import StateError, decode_frame, encode_frame
+from coperc.sim.world import World
+
+ROOT = Path(__file__).resolve().parents[1]
+WALL_CLOCK_FIELDS = ("wall_clock", "timing")
+
+
+def tiny_scenario(tmp_path: Path, cavs: int) -> Path:
+    """The intersection with `cavs` CAVs, 64x48 cameras, a 32x32 grid of 2 m and a tiny TVB."""
+    torch.manual_seed(0)
+    config = dataclasses.replace(PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0,
+                                 backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2,
+                                 latent_channels=(8, 8, 8), decoder_channels=(8, 8), head_channels=8)
+    checkpoint = tmp_path / "tiny.pt"
+    save(checkpoint, build_model("tvb", config).eval(), config)
+    doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
+    doc["env"]["config"]["controlled_vehicles"] = cavs
+    doc["cavs"]["count"] = cavs
+    doc["cameras"].update(width=64, height=48)
+    doc["bev"] = {"cells": 32, "resolution": 2.0}
+    doc["comm"].update(bandwidth_mbps=[0.1, None], latency_ms=[0, 100], loss=[0, 0.5])
+    doc["model"] = {"checkpoint": str(checkpoint), "samples": 4}
+    path = tmp_path / "tiny.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _without_wall_clock(results: dict) -> dict:
+    out = {k: v for k, v in results.items() if k not in WALL_CLOCK_FIELDS}
+    out["bus"] = {k: v for k, v in results["bus"].items() if k != "latency_ms"}
+    return out
+
+
+def test_world_state_round_trips_and_rejects_garbage():
+    scn = load_scenario(ROOT / "scenarios" / "intersection.yaml")
+    world = World(scn)
+    frame = next(world.frames(1))
+    world.close()
+    back = decode_frame(encode_frame(frame))
+    assert back.vehicles == frame.vehicles and back.cav_ids == frame.cav_ids and back.occluders == frame.occluders
+    assert all(np.array_equal(a, b) for a, b in zip(back.road.drivable, frame.road.drivable))
+    for junk in (b"\xff\x00", b"[]", b'{"format": "coperc.world/1"}', encode_frame(frame)[:-10]):
+        with pytest.raises(StateError, match="world state"):
+            decode_frame(junk)
+
+
+def test_sweep_settings_cover_every_list():
+    scn = load_scenario(ROOT / "scenarios" / "intersection.yaml")
+    settings = link_settings(scn)
+    assert [s.bandwidth_mbps for s in settings if s.sweep == "bandwidth"] == list(scn.comm.bandwidth_mbps)
+    assert [s.latency_ms for s in settings if s.sweep == "latency"] == list(scn.comm.latency_ms)
+    assert [s.loss for s in settings if s.sweep == "loss"] == list(scn.comm.loss)
+    assert len({s.id for s in settings}) == len(settings)
+    assert protocol.parse_payload_key(protocol.payload_key("r1", 7, PayloadKind.CONFIDENCE, "L3")) == (7, "confidence", "L3")
+
+
+def test_run_is_deterministic_and_writes_the_report(tmp_path):
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    scn = load_scenario(scenario)
+    outs = []
+    for k in range(2):
+        report = run(scn, str(scenario), tmp_path / f"run{k}", frames=4)
+        outs.append(json.loads((report.parent / "results.json").read_text()))
+        assert report.read_text().startswith("# ")
+        assert (report.parent / "results.csv").is_file()
+        assert (report.parent / "plots" / "iou_vs_bandwidth.png").is_file()
+    first, second = outs
+    names = list(scn.fusion.strategies)
+    assert len(first["results"]) == len(link_settings(scn)) * len(names)
+    assert {r["strategy"] for r in first["results"]} == set(names)
+    assert _without_wall_clock(first) == _without_wall_clock(second)
+    by = {(r["setting"], r["strategy"]): r for r in first["results"]}
+    # One peer over 4 frames: losing half the messages at loss=0.5 loses some, lossless none.
+    assert by[("loss=0", "mean")]["lost"] == 0 and by[("loss=0.5", "mean")]["lost"] > 0
+    # At 0.1 Mbps (1250 bytes a frame at 10 Hz) nothing larger is ever sent.
+    assert by[("bw=0.1", "mean")]["bytes_per_frame"] <= 1250
+
+
+def _pid_of(run_id: str, slot: int) -> int | None:
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            argv = (entry / "cmdline").read_bytes().split(b"\0")
+        except OSError:
+            continue
+        if b"agents.vehicle" in argv and run_id.encode() in argv and argv[argv.index(b"--slot") + 1] == str(slot).encode():
+            return int(entry.name)
+    return None
+
+
+def _junk(run_id: str) -> list[bytes]:
+    """Random bytes, a cut header, a wrong run, and a valid-checksum header declaring a huge shape."""
+    rng = np.random.default_rng(0)
+    array = np.full((3, 32, 32), 0.5, np.float32)
+    good = encode_message(run=run_id, sender=1, frame=0, capture_time=0.0, pose=(0.0, 0.0, 0.0),
+                          kind=PayloadKind.CONFIDENCE, codec=CodecSpec(ValueCodec.FLOAT32), shape=array.shape,
+                          body=encode(array, CodecSpec(ValueCodec.FLOAT32)))
+    huge = bytearray(good[:96])
+    struct.pack_into("<4I", huge, 72, 3, 60000, 60000, 0)
+    struct.pack_into("<I", huge, 92, zlib.crc32(bytes(huge[:92])))
+    wrong_run = encode_message(run="other", sender=1, frame=0, capture_time=0.0, pose=(0.0, 0.0, 0.0),
+                               kind=PayloadKind.CONFIDENCE, codec=CodecSpec(ValueCodec.FLOAT32), shape=array.shape,
+                               body=encode(array, CodecSpec(ValueCodec.FLOAT32)))
+    return [rng.bytes(500), good[:50], good[:-7], bytes(huge) + good[96:], wrong_run]
+
+
+def test_killed_vehicle_and_fuzzed_messages_do_not_stop_the_run(tmp_path):
+    scenario = tiny_scenario(tmp_path, cavs=3)
+    scn = load_scenario(scenario)
+    run_id, port = secrets.token_hex(4), free_port()
+    outcome: dict[str, object] = {}
+
+    def go() -> None:
+        try:
+            outcome["report"] = run(scn, str(scenario), tmp_path / "run", frames=12, run_id=run_id, port=port)
+        except RunError as exc:
+            outcome["error"] = exc
+
+    thread = threading.Thread(target=go)
+    thread.start()
+    junk = _junk(run_id)
+    with Bus(BusConfig.member(run_id, f"tcp/127.0.0.1:{port}")) as bus:
+        progress = bus.subscribe(protocol.progress_key(run_id), maxsize=256)
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and thread.is_alive():
+            item = progress.get(timeout=0.5)
+            if item is not None and json.loads(item.payload)["frame"] >= 2:
+                break
+        for data in junk:
+            bus.put(protocol.payload_key(run_id, 1, PayloadKind.CONFIDENCE, "L0"), data)
+        pid = _pid_of(run_id, 2)
+        assert pid is not None, "vehicle 2 is not running"
+        os.kill(pid, signal.SIGKILL)
+    thread.join(timeout=300)
+    assert "error" not in outcome, outcome.get("error")
+    results = json.loads((outcome["report"].parent / "results.json").read_text())
+    assert [f["slot"] for f in results["faults"]] == [2]
+    assert 2 <= results["faults"][0]["frame"] < 12
+    assert results["bus"]["malformed"] >= len(junk)
+    assert "vehicle" in outcome["report"].read_text().split("## Faults")[1].split("##")[0]
+
+
+def test_bad_checkpoint_is_reported_before_any_process_starts(tmp_path):
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    scn = load_scenario(scenario)
+    other = dataclasses.replace(scn, bev=dataclasses.replace(scn.bev, cells=64))
+    with pytest.raises(RunError, match="grid"):
+        run(other, str(scenario), tmp_path / "never", frames=2)
+    assert not (tmp_path / "never").exists()
