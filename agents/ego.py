@@ -21,6 +21,7 @@ from coperc.eval.report import write_json, write_report
 from coperc.fusion import build_strategies
 from coperc.models.checkpoint import CheckpointError, load
 from coperc.runtime import protocol
+from coperc.runtime.run import checkpoint_of
 from coperc.runtime.ego import EgoNode
 from coperc.runtime.vehicle import OWN_LEVEL
 from coperc.sim.state import StateError, decode_frame
@@ -31,7 +32,8 @@ MAX_BODY_BYTES = 64 * 1024 * 1024
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coperc agent ego", description=__doc__.splitlines()[0])
     protocol.add_common_arguments(parser)
-    parser.add_argument("--checkpoint", required=True, help="TVB checkpoint (its BAF fuses candidates across vehicles)")
+    parser.add_argument("--checkpoint", default=None,
+                        help="TVB checkpoint whose BAF fuses across vehicles (default: the scenario's, else the shipped weights)")
     parser.add_argument("--out", required=True, help="run folder to write")
     parser.add_argument("--pictures", type=int, default=3, help="frames to draw as BEV pictures (default 3)")
     return parser
@@ -128,7 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     scn = load_scenario(args.scenario)
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
-    checkpoint = load(args.checkpoint)
+    checkpoint = load(args.checkpoint or checkpoint_of(scn))
     node = EgoNode(scn, build_strategies(scn.fusion.strategies, checkpoint.model.fusion), scn.seed)
     slots, ego_slot = scn.cavs.count, scn.cavs.ego
     out = Path(args.out)
@@ -174,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
         results = {
             "scenario": scn.name, "scenario_file": str(args.scenario), "seed": scn.seed, "frames": args.frames,
             "frame_rate": scn.frame_rate, "ego": {"slot": ego_slot}, "cavs": scn.cavs.count,
-            "checkpoint": str(args.checkpoint), "samples": scn.model.samples, "payload": scn.fusion.payload,
+            "checkpoint": str(args.checkpoint or checkpoint_of(scn)), "samples": scn.model.samples, "payload": scn.fusion.payload,
             "settings": [s.as_dict() for s in node.settings], "results": node.results(),
             "bus": {"messages": inbox.count, "bytes": inbox.bytes, "malformed": sum(inbox.malformed.values()),
                     "malformed_by_reason": dict(inbox.malformed), "latency_ms": _stats(inbox.latency_ms)},

@@ -1,5 +1,7 @@
-"""Vehicle agent: one CAV slot. Renders its cameras from each world frame, runs its own TVB, and
-publishes one payload per bandwidth level plus a report of what it sent."""
+"""Vehicle agent: one CAV slot, which renders its cameras and runs its own TVB on every frame.
+
+It publishes one payload per bandwidth level of the sweep, plus a report of what it sent.
+"""
 
 from __future__ import annotations
 
@@ -12,6 +14,7 @@ from coperc.comm.bus import Bus, BusError, keys
 from coperc.config import load_scenario
 from coperc.models.checkpoint import CheckpointError, load
 from coperc.runtime import protocol
+from coperc.runtime.run import checkpoint_of
 from coperc.runtime.vehicle import VehicleNode
 from coperc.sim.state import StateError, decode_frame
 
@@ -20,7 +23,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coperc agent vehicle", description=__doc__.splitlines()[0])
     protocol.add_common_arguments(parser)
     parser.add_argument("--slot", type=int, required=True, help="which CAV of the scenario (0 = the first)")
-    parser.add_argument("--checkpoint", required=True, help="TVB checkpoint this vehicle runs")
+    parser.add_argument("--checkpoint", default=None,
+                        help="TVB checkpoint this vehicle runs (default: the scenario's, else the shipped weights)")
     return parser
 
 
@@ -30,7 +34,7 @@ def main(argv: list[str] | None = None) -> int:
     scn = load_scenario(args.scenario)
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
-    node = VehicleNode(scn, load(args.checkpoint), args.run, args.slot, is_ego=args.slot == scn.cavs.ego)
+    node = VehicleNode(scn, load(args.checkpoint or checkpoint_of(scn)), args.run, args.slot, is_ego=args.slot == scn.cavs.ego)
     with Bus(protocol.bus_config(args)) as bus:
         frames = bus.subscribe(keys.world(args.run), maxsize=protocol.PIPELINE_DEPTH + 8, on_full="drop_newest")
         ended = bus.subscribe(protocol.end_key(args.run), maxsize=4)

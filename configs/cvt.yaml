@@ -1,14 +1,15 @@
-# The deterministic CVT baseline at the CPU default size (4 cameras 96x128, BEV 128x128 at 0.5 m); the baseline
-# TVB is compared with.
+# The deterministic CVT baseline, same data and recipe as tvb.yaml (batch 8: it is 4x cheaper a step).
+# coperc/weights/cvt.pt; TVB is compared with it.
 kind: cvt
 preset: cvt
 model: {}
-steps: 1200
+steps: 3000
 batch_size: 8
 lr: 0.002
-warmup_steps: 50
-val_every: 300
+warmup_steps: 100
+val_every: 500
 val_limit: 120
 val_samples: 4
 seed: 0
 threads: 1
+vehicle_target: visible    # a single car is trained on what its cameras can see

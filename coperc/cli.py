@@ -126,7 +126,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if grid != (ckpt.config.bev_height, ckpt.config.bev_width):
             raise UserError(f"{path}: predicts {ckpt.config.bev_height}x{ckpt.config.bev_width} BEV cells, "
                             f"{args.data}/{args.split} has {grid[0]}x{grid[1]}")
-    report = {"data": str(args.data), "split": args.split, "samples": args.samples, "models": {}}
+    drivable = split.bev[:, 1].flatten(1).float().mean(1)
+    # Predicting "road everywhere" scores IoU = road fraction: the bar a model must clear.
+    report = {"data": str(args.data), "split": args.split, "samples": args.samples, "models": {},
+              "trivial_all_road_iou": {"opv2v": float(drivable.mean()), "cvt": float(split.bev[:, 1].float().mean())}}
+    print(f"trivial all-road drivable IoU: per-frame {report['trivial_all_road_iou']['opv2v']:.3f}, "
+          f"accumulated {report['trivial_all_road_iou']['cvt']:.3f}")
     for ckpt, path in zip(models, [args.checkpoint, args.baseline]):
         figures = evaluate(ckpt.model, split, samples=args.samples, seed=args.seed, device=device,
                            label_text=f"eval {ckpt.kind}")
@@ -177,7 +182,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     out = Path(args.out) if args.out else Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     bar = ProgressBar(args.frames, f"run {scn.name}", unit="frames")
     try:
-        report = run(scn, args.scenario, out, args.frames, connect=args.connect, on_progress=lambda d, t: bar.update(d))
+        report = run(scn, args.scenario, out, args.frames, connect=args.connect, threads=args.threads,
+                     on_progress=lambda d, t: bar.update(d))
     except (RunError, CheckpointError, BusError) as exc:
         raise UserError(str(exc)) from None
     finally:
@@ -316,6 +322,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=_non_negative, default=None, help="override the scenario's seed")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="join a Zenoh router at ENDPOINT (tcp/HOST:PORT) instead of the embedded loopback bus")
+    p.add_argument("--threads", type=_positive, default=1,
+                   help="torch threads per agent process (default 1: the agents outnumber the cores)")
     p.set_defaults(run=cmd_run)
 
     p = sub.add_parser("agent", help="start one agent (world, vehicle or ego) by hand",

@@ -51,6 +51,9 @@ class TrainConfig:
     val_limit: int = 0             # validate on the first this many samples (0: all)
     seed: int = 0
     threads: int = 0               # torch CPU threads (0: leave torch's default)
+    vehicle_target: str = "all"    # "visible": train the vehicle channel on the vehicles this CAV's
+                                   # cameras see (a single car cannot know about hidden ones); "all":
+                                   # every vehicle in range. Validation always scores "all".
 
     def model_config(self) -> ModelConfig:
         """The ModelConfig this run trains."""
@@ -84,6 +87,8 @@ def load_train_config(path: str | Path) -> TrainConfig:
         raise TrainConfigError(f"{path}: kind: expected one of {sorted(checkpoint.MODELS)}, got {config.kind!r}")
     if config.preset not in PRESETS:
         raise TrainConfigError(f"{path}: preset: expected one of {sorted(PRESETS)}, got {config.preset!r}")
+    if config.vehicle_target not in ("all", "visible"):
+        raise TrainConfigError(f"{path}: vehicle_target: expected 'all' or 'visible', got {config.vehicle_target!r}")
     for key in ("steps", "batch_size", "val_every", "val_samples"):
         if getattr(config, key) < 1:
             raise TrainConfigError(f"{path}: {key}: expected at least 1, got {getattr(config, key)}")
@@ -178,6 +183,8 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         if cursor + config.batch_size > len(order):
             order, cursor = torch.randperm(len(train_split), generator=generator), 0
         batch = train_split.batch(order[cursor:cursor + config.batch_size], device)
+        if config.vehicle_target == "visible":
+            batch["bev"][:, 0] *= batch["visibility"]
         cursor += config.batch_size
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(config, step)

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 from typing import Any
 
 from coperc.comm.bus import BusConfig, keys
@@ -105,7 +104,6 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
 
 def limit_threads(threads: int) -> None:
     """Keep this process to `threads` CPU threads (several agents share a few cores)."""
-    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import torch
 
     torch.set_num_threads(max(1, threads))

@@ -67,7 +67,7 @@ def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None
 
 def _spawn(name: str, module: str, argv: list[str], logs: Path) -> Agent:
     log = logs / f"{name}.log"
-    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
     with log.open("w") as handle:
         process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=handle, stderr=subprocess.STDOUT,
                                    env=env, start_new_session=True)
@@ -95,11 +95,13 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect: str | None = None,
         on_progress: Callable[[int, int], None] | None = None, run_id: str | None = None,
-        port: int | None = None) -> Path:
+        port: int | None = None, threads: int = 1) -> Path:
     """Run the scenario for `frames` frames; returns the report's path (RunError if it failed).
 
     `on_progress(frame, frames)` is called as the ego finishes frames. `run_id` and `port` (of
-    the embedded hub on loopback) are chosen freshly unless given.
+    the embedded hub on loopback) are chosen freshly unless given. `threads`: torch CPU threads
+    of each agent; one each is best when the agents outnumber the cores
+    (benchmarks/bench_run.py measures it).
     """
     checkpoint = checkpoint_of(scenario)
     preflight(scenario, checkpoint, connect)
@@ -119,7 +121,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    common = [scenario_path, "--run", run_id, "--frames", str(frames), "--seed", str(scenario.seed)]
+    common = [scenario_path, "--run", run_id, "--frames", str(frames), "--seed", str(scenario.seed),
+              "--threads", str(threads)]
     agents: list[Agent] = []
     interrupted = False
     try:

@@ -1,4 +1,4 @@
-# Ablation of configs/tvb.yaml: no normalizing flow (K = 0), everything else equal.
+# Ablation pair (with tvb-k4.yaml): no normalizing flow (K = 0), everything else equal.
 kind: tvb
 preset: tvb
 model:
