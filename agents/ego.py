@@ -139,6 +139,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.pictures else set()
     pictures, faults, first_frame_time = [], [], None
     last_cav: dict[int, int] = {}  # slot -> the vehicle it drove last
+    first_cavs: list[int] = []     # the CAVs' vehicle ids at the first frame
     with Bus(protocol.bus_config(args), max_message_bytes=MAX_BODY_BYTES + 4096) as bus:
         inbox = Inbox(bus, args.run, slots)
         bus.declare_liveliness("ego", 0)
@@ -161,6 +162,7 @@ def main(argv: list[str] | None = None) -> int:
                     print(f"ego: vehicle agent {slot} is gone (liveliness) at frame {index}; going on without it",
                           file=sys.stderr)
             frame = inbox.world[index]
+            first_cavs = first_cavs or list(frame.cav_ids)
             ego_cav = frame.cav_ids[ego_slot]
             own = inbox.messages[(index, ego_cav)]
             received = {cav: levels for (f, cav), levels in inbox.messages.items() if f == index and cav != ego_cav}
@@ -175,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
         seconds = time.time() - started
         results = {
             "scenario": scn.name, "scenario_file": str(args.scenario), "seed": scn.seed, "frames": args.frames,
-            "frame_rate": scn.frame_rate, "ego": {"slot": ego_slot}, "cavs": scn.cavs.count,
+            "frame_rate": scn.frame_rate, "ego": first_cavs[ego_slot], "ego_slot": ego_slot, "cavs": first_cavs,
             "checkpoint": str(args.checkpoint or checkpoint_of(scn)), "samples": scn.model.samples, "payload": scn.fusion.payload,
             "settings": [s.as_dict() for s in node.settings], "results": node.results(),
             "bus": {"messages": inbox.count, "bytes": inbox.bytes, "malformed": sum(inbox.malformed.values()),

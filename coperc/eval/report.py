@@ -449,18 +449,20 @@ def _sweep_section(results, sweep: str) -> list[str]:
         body.append([strat] + cells)
     lines += _md_table(["strategy"] + labels, body) + [""]
 
-    lines += [f"Traffic per {sweep} level (bytes per message on the wire, per link per frame):", ""]
+    # Every strategy that fuses peers sees the same link in a setting: one row per level.
+    lines += [f"Traffic per {sweep} level (bytes per message on the wire, per link per frame; "
+              "the same for every strategy that fuses peers):", ""]
     body = []
     for lab, s in zip(labels, settings):
-        for strat in strategies:
-            row = lookup.get((str(s.get("id")), strat))
-            if row is None:
-                continue
-            body.append([lab, strat, _bytes_str(row.get("bytes_per_frame")), _codecs_str(row),
-                         _int_or_missing(row.get("delivered")), _int_or_missing(row.get("late")),
-                         _int_or_missing(row.get("lost"))])
-    lines += _md_table([sweep, "strategy", "bytes/frame", "codec(s)", "delivered", "late", "lost"],
-                       body) + [""]
+        rows = [lookup.get((str(s.get("id")), strat)) for strat in strategies]
+        row = next((r for r in rows if r is not None and r.get("bytes_per_frame") is not None),
+                   next((r for r in rows if r is not None), None))
+        if row is None:
+            continue
+        body.append([lab, _bytes_str(row.get("bytes_per_frame")), _codecs_str(row),
+                     _int_or_missing(row.get("delivered")), _int_or_missing(row.get("late")),
+                     _int_or_missing(row.get("lost"))])
+    lines += _md_table([sweep, "bytes/frame", "codec(s)", "delivered", "late", "lost"], body) + [""]
     return lines
 
 
