@@ -249,11 +249,15 @@ def test_hand_computed_values():
     assert torch.allclose(AttentionFusion(0.5).fuse(inputs), torch.full((3, H, W), 0.5))  # equal confidence
     sure = AgentMaps(torch.full((1, 3, H, W), 0.99), torch.ones(H, W))
     assert float(AttentionFusion(0.1).fuse(FusionInput(ego, [sure])).mean()) > 0.9  # the confident one wins
-    # an untrained BAF is the g-weighted mean of all candidates: equal candidates within each agent
-    # and an MLP score -> 2 ego candidates and 1 peer candidate share the softmax weights
+    # an untrained BAF is the g-weighted mean of its candidates. A peer that sent one map meets
+    # the ego's own fused map (one each); peers that sent candidates meet the ego's candidates.
     module = BevAttentionFusion(hidden=4, kernel=3)
     out = CooperativeBAF(module).fuse(inputs)
-    assert torch.allclose(out, torch.sigmoid(module(torch.cat([ego, peer.probs])[None])[0]), atol=1e-5)
+    ego_map = inputs.ego_map()[None]
+    assert torch.allclose(out, torch.sigmoid(module(torch.cat([ego_map, peer.probs])[None])[0]), atol=1e-5)
+    many = AgentMaps(torch.full((3, 3, H, W), 0.8), torch.ones(H, W))
+    out = CooperativeBAF(module).fuse(FusionInput(ego, [many]))
+    assert torch.allclose(out, torch.sigmoid(module(torch.cat([ego, many.probs])[None])[0]), atol=1e-5)
 
 
 def test_input_validation_and_message_helper():

@@ -196,7 +196,9 @@ class CooperativeBAF:
 
     The module is typically the ego TVB's trained `model.fusion`. An agent's candidates count
     only inside its valid mask (see `masked_baf_logits`). Each candidate is weighted on its own,
-    so an agent that sends N candidates weighs about N times one that sends a single confidence map.
+    so the ego contributes in the same currency as its peers: its N candidates when every peer
+    sent candidates, its own fused map when some peer sent a single confidence map (otherwise N
+    ego candidates would outvote each peer's one map N to 1).
     """
 
     name = "baf"
@@ -205,7 +207,8 @@ class CooperativeBAF:
         self.module = module
 
     def fuse(self, inputs: FusionInput) -> torch.Tensor:
-        ego = inputs.ego
+        single_maps = any(a.probs.shape[0] == 1 for a in inputs.agents)
+        ego = inputs.ego_map()[None] if single_maps else inputs.ego
         probs = torch.cat([ego] + [a.probs.to(ego.dtype) for a in inputs.agents], dim=0)
         ego_valid = torch.ones((ego.shape[0],) + tuple(ego.shape[-2:]), dtype=torch.bool, device=ego.device)
         valid = torch.cat([ego_valid] + [a.valid.expand(a.probs.shape[0], -1, -1) for a in inputs.agents], dim=0)
