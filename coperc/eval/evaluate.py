@@ -28,13 +28,19 @@ class Scores:
 
     bins: int = 10
     iou: IoUAccumulator = field(default_factory=lambda: IoUAccumulator(NUM_CLASSES))
+    # vehicles against the vehicles this CAV's cameras see: what one car alone can get right
+    visible: IoUAccumulator = field(default_factory=lambda: IoUAccumulator(1))
     ged: list[float] = field(default_factory=list)
     # per confidence bin: cell count, summed confidence, summed positives (ECE over the whole split)
     calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, 10)))
 
-    def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool) -> None:
-        """One frame: fused probabilities (3, H, W), candidate probabilities (N, 3, H, W), target."""
+    def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
+            visibility: np.ndarray | None = None) -> None:
+        """One frame: fused probabilities (3, H, W), candidate probabilities (N, 3, H, W), target,
+        and optionally the (H, W) footprints of the vehicles the CAV sees."""
         self.iou.add(fused, target)
+        if visibility is not None:
+            self.visible.add(fused[:1], target[:1] * visibility[None])
         p, y = fused.ravel().astype(np.float64), (target.ravel() > 0.5)
         which = np.clip((p * self.bins).astype(int), 0, self.bins - 1)
         self.calibration += np.stack([np.bincount(which, minlength=self.bins),
@@ -55,10 +61,13 @@ class Scores:
             "frames": len(self.iou.per_frame),
             "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
             "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
-            "mean_iou_opv2v": finite_or_none(np.nanmean(opv2v)),
+            "mean_iou_opv2v": finite_or_none(np.nanmean(opv2v)),  # over the three classes
             "mean_iou_cvt": finite_or_none(np.nanmean(cvt)),
             "ece": self.ece(),
         }
+        if self.visible.per_frame:
+            out["iou_opv2v"]["vehicle_visible"] = finite_or_none(self.visible.opv2v()[0])
+            out["iou_cvt"]["vehicle_visible"] = finite_or_none(self.visible.cvt()[0])
         if self.ged:
             out["ged2"] = float(np.mean(self.ged))
         return out
@@ -91,10 +100,10 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory, *, samples: int | Non
         index = torch.arange(start, min(start + batch_size, len(split)))
         batch = split.batch(index, device)
         pred = predict(model, batch, samples, generator)
-        target = batch["bev"].cpu().numpy()
+        target, visibility = batch["bev"].cpu().numpy(), batch["visibility"].cpu().numpy()
         fused, cands = pred["fused"].cpu().numpy(), pred["candidates"].cpu().numpy()
         for b in range(len(index)):
-            scores.add(fused[b], cands[b], target[b], diversity)
+            scores.add(fused[b], cands[b], target[b], diversity, visibility[b])
     return scores.summary()
 
 
