@@ -64,7 +64,7 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
     assert main(["eval", str(out / "best.pt"), "--data", str(tiny_data), "--samples", "3", "--json", str(report),
                  "--pictures", str(pictures), "--pictures-count", "1"]) == 0
     figures = json.loads(report.read_text())["models"][str(out / "best.pt")]
-    assert set(figures["iou_opv2v"]) == {"vehicle", "drivable", "lane"} and 0.0 <= figures["ece"] <= 1.0
+    assert set(figures["iou_opv2v"]) == {"vehicle", "drivable", "lane", "vehicle_visible"} and 0.0 <= figures["ece"] <= 1.0
     assert "ged2" in figures
     assert len(list(pictures.glob("*.png"))) == 1
 
