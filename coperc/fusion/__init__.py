@@ -1,4 +1,5 @@
-"""Fusion in the ego frame: warping received maps (warp.py) and map-level fusion strategies (strategies.py)."""
+"""Fusion in the ego frame: warping (warp.py), map-level strategies (strategies.py) and learned
+feature-level strategies on warped BEV features (learned.py)."""
 
 from coperc.fusion.strategies import (
     KNOWN_STRATEGIES,
@@ -13,9 +14,27 @@ from coperc.fusion.strategies import (
     build_strategies,
     masked_baf_logits,
 )
+from coperc.fusion.learned import (
+    KNOWN_FEATURE_FUSIONS,
+    AttFuse,
+    ConvGRUCell,
+    DiscoNet,
+    FCooper,
+    FeatureFusion,
+    V2VNet,
+    build_feature_fusion,
+)
 from coperc.fusion.warp import warp, warp_to_ego
 
 __all__ = [
+    "KNOWN_FEATURE_FUSIONS",
+    "AttFuse",
+    "ConvGRUCell",
+    "DiscoNet",
+    "FCooper",
+    "FeatureFusion",
+    "V2VNet",
+    "build_feature_fusion",
     "KNOWN_STRATEGIES",
     "AgentMaps",
     "AttentionFusion",
