@@ -133,6 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     checkpoint = load(args.checkpoint or checkpoint_of(scn))
     node = EgoNode(scn, build_strategies(scn.fusion.strategies, checkpoint.model.fusion), scn.seed)
     slots, ego_slot = scn.cavs.count, scn.cavs.ego
+    ego_slots = list(range(slots)) if args.every_ego else [ego_slot]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     picture_frames = set(np.linspace(0, args.frames - 1, args.pictures + 2)[1:-1].round().astype(int).tolist()) \
@@ -149,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
             while not inbox.complete(index, slots):
                 if not inbox.pump():
                     time.sleep(0.002)
-                if ego_slot in inbox.lost and (index, ego_slot) not in inbox.report:
+                if not args.every_ego and ego_slot in inbox.lost and (index, ego_slot) not in inbox.report:
                     print(f"ego: the ego's own vehicle agent (slot {ego_slot}) is gone; cannot go on", file=sys.stderr)
                     return 1
                 if time.monotonic() > deadline:
@@ -163,13 +164,17 @@ def main(argv: list[str] | None = None) -> int:
                           file=sys.stderr)
             frame = inbox.world[index]
             first_cavs = first_cavs or list(frame.cav_ids)
-            ego_cav = frame.cav_ids[ego_slot]
-            own = inbox.messages[(index, ego_cav)]
-            received = {cav: levels for (f, cav), levels in inbox.messages.items() if f == index and cav != ego_cav}
-            fused = node.step(frame, ego_cav, own[f"{OWN_LEVEL}/candidates"].array, own[f"{OWN_LEVEL}/confidence"].array,
-                              received)
-            if index in picture_frames:
-                pictures.append(_picture(out, index, fused))
+            for slot in ego_slots:
+                if (slot in inbox.lost and (index, slot) not in inbox.report) or slot >= len(frame.cav_ids):
+                    continue  # an ego in turn whose agent is gone: the others go on
+                ego_cav = frame.cav_ids[slot]
+                own = inbox.messages[(index, ego_cav)]
+                received = {cav: {k: m for k, m in levels.items() if not k.startswith(OWN_LEVEL)}
+                            for (f, cav), levels in inbox.messages.items() if f == index and cav != ego_cav}
+                fused = node.step(frame, ego_cav, own[f"{OWN_LEVEL}/candidates"].array,
+                                  own[f"{OWN_LEVEL}/confidence"].array, received)
+                if index in picture_frames and slot == ego_slot:
+                    pictures.append(_picture(out, index, fused))
             inbox.forget(index)
             ack.put(protocol.dump({"frame": index}))
             bus.put(protocol.progress_key(args.run), protocol.dump({"frame": index, "frames": args.frames}))
@@ -178,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
         results = {
             "scenario": scn.name, "scenario_file": str(args.scenario), "seed": scn.seed, "frames": args.frames,
             "frame_rate": scn.frame_rate, "ego": first_cavs[ego_slot], "ego_slot": ego_slot, "cavs": first_cavs,
+            "every_ego": args.every_ego,
             "checkpoint": str(args.checkpoint or checkpoint_of(scn)), "samples": scn.model.samples, "payload": scn.fusion.payload,
             "settings": [s.as_dict() for s in node.settings], "results": node.results(),
             "bus": {"messages": inbox.count, "bytes": inbox.bytes, "malformed": sum(inbox.malformed.values()),

@@ -34,7 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     scn = load_scenario(args.scenario)
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
-    node = VehicleNode(scn, load(args.checkpoint or checkpoint_of(scn)), args.run, args.slot, is_ego=args.slot == scn.cavs.ego)
+    is_ego = args.every_ego or args.slot == scn.cavs.ego
+    node = VehicleNode(scn, load(args.checkpoint or checkpoint_of(scn)), args.run, args.slot, send_own=is_ego,
+                       send_levels=args.every_ego or not is_ego)
     with Bus(protocol.bus_config(args)) as bus:
         frames = bus.subscribe(keys.world(args.run), maxsize=protocol.PIPELINE_DEPTH + 8, on_full="drop_newest")
         ended = bus.subscribe(protocol.end_key(args.run), maxsize=4)

@@ -1,7 +1,7 @@
 # The default demo: four connected vehicles approach an unsignalised four-way intersection
 # from its four arms; buildings on the corners hide the cross traffic from each of them.
 name: intersection
-seed: 0
+seed: 5
 frame_rate: 10
 episode_seconds: 30
 env:

@@ -109,6 +109,18 @@ def test_run_is_deterministic_and_writes_the_report(tmp_path):
     assert by[("bw=0.1", "mean")]["bytes_per_frame"] <= 1250
 
 
+def test_every_cav_as_ego_in_turn_pools_both_egos(tmp_path):
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    scn = load_scenario(scenario)
+    one = json.loads((run(scn, str(scenario), tmp_path / "one", frames=3).parent / "results.json").read_text())
+    both = json.loads((run(scn, str(scenario), tmp_path / "both", frames=3, every_ego=True).parent
+                       / "results.json").read_text())
+    assert both["every_ego"] and not one["every_ego"]
+    row = lambda r: next(x for x in r["results"] if x["setting"] == "loss=0" and x["strategy"] == "mean")
+    # Each of the two CAVs receives the other's 3 messages: twice the single ego's count.
+    assert row(one)["delivered"] == 3 and row(both)["delivered"] == 6
+
+
 def _pid_of(run_id: str, slot: int) -> int | None:
     for entry in Path("/proc").iterdir():
         if not entry.name.isdigit():

@@ -102,7 +102,8 @@ class EgoNode:
             burst_length=comm.burst_length, range_m=comm.range_m, pose_noise=comm.pose_noise.enabled,
             sigma_xy_m=comm.pose_noise.sigma_xy_m, sigma_yaw_deg=comm.pose_noise.sigma_yaw_deg), seed)
             for s in self.settings}
-        self.in_flight: dict[str, dict[int, list[_InFlight]]] = {s.id: {} for s in self.settings}
+        # per setting, per link (receiver, sender): its messages in the air or newest arrived
+        self.in_flight: dict[str, dict[tuple[int, int], list[_InFlight]]] = {s.id: {} for s in self.settings}
         self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
         self.links = {s.id: _LinkStats() for s in self.settings}
         self.frames = 0
@@ -111,9 +112,11 @@ class EgoNode:
     @torch.inference_mode()
     def step(self, frame: WorldFrame, ego_cav: int, own_candidates: np.ndarray, own_fused: np.ndarray,
              received: dict[int, dict[str, Message]]) -> dict[str, dict[str, np.ndarray]]:
-        """Fuse and score one frame; returns fused probabilities per setting and strategy.
+        """Fuse and score one frame as seen by `ego_cav`; returns fused probabilities per setting and strategy.
 
-        received: peer vehicle id -> level name -> its message captured at this frame.
+        received: peer vehicle id -> level name -> its message captured at this frame. Calling
+        this for several egos of one frame (every CAV as ego in turn) scores them all into the
+        same figures: each ego has its own links.
         """
         t0 = time.perf_counter()
         ego = frame.vehicle(ego_cav)
@@ -129,13 +132,16 @@ class EgoNode:
         for setting in self.settings:
             self._transmit(setting, frame, ego_cav, ego, received)
             agents, used = [], []
-            for sender, flights in self.in_flight[setting.id].items():
+            links = self.in_flight[setting.id]
+            for (receiver, sender), flights in sorted(links.items()):
+                if receiver != ego_cav:
+                    continue
                 arrived = [f for f in flights if f.arrival < deadline]
                 if not arrived:
                     continue
                 newest = max(arrived, key=lambda f: f.message.capture_time)
                 # Keep the newest arrived and everything still in the air.
-                self.in_flight[setting.id][sender] = [f for f in flights if f.arrival >= deadline or f is newest]
+                links[(receiver, sender)] = [f for f in flights if f.arrival >= deadline or f is newest]
                 if frame.time - newest.message.capture_time > MAX_AGE_S:
                     continue
                 key = (sender, id(newest.message), newest.pose)
@@ -183,7 +189,7 @@ class EgoNode:
             if delivery.arrival_time >= msg.capture_time + self.dt:
                 stats.late += 1
             pose = channel.noisy_pose(sender, msg.pose)
-            self.in_flight[setting.id].setdefault(sender, []).append(_InFlight(delivery.arrival_time, msg, pose))
+            self.in_flight[setting.id].setdefault((ego_cav, sender), []).append(_InFlight(delivery.arrival_time, msg, pose))
 
     def results(self) -> list[dict[str, object]]:
         """One row per (setting, strategy) in the results.json schema."""

@@ -91,6 +91,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--client", action="store_true",
                         help="with --connect: join as a Zenoh client (of a zenohd router) instead of a peer")
     parser.add_argument("--threads", type=int, default=1, help="torch CPU threads of this process (default 1)")
+    parser.add_argument("--every-ego", action="store_true",
+                        help="evaluate every CAV as ego in turn (figures pooled over them); all agents must agree")
 
 
 def bus_config(args: argparse.Namespace) -> BusConfig:

@@ -95,13 +95,13 @@ def _tail(path: Path, lines: int = 15) -> str:
 
 def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect: str | None = None,
         on_progress: Callable[[int, int], None] | None = None, run_id: str | None = None,
-        port: int | None = None, threads: int = 1) -> Path:
+        port: int | None = None, threads: int = 1, every_ego: bool = False) -> Path:
     """Run the scenario for `frames` frames; returns the report's path (RunError if it failed).
 
     `on_progress(frame, frames)` is called as the ego finishes frames. `run_id` and `port` (of
     the embedded hub on loopback) are chosen freshly unless given. `threads`: torch CPU threads
     of each agent; one each is best when the agents outnumber the cores
-    (benchmarks/bench_run.py measures it).
+    (benchmarks/bench_run.py measures it). `every_ego`: score every CAV as ego in turn.
     """
     checkpoint = checkpoint_of(scenario)
     preflight(scenario, checkpoint, connect)
@@ -122,7 +122,7 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
     common = [scenario_path, "--run", run_id, "--frames", str(frames), "--seed", str(scenario.seed),
-              "--threads", str(threads)]
+              "--threads", str(threads)] + (["--every-ego"] if every_ego else [])
     agents: list[Agent] = []
     interrupted = False
     try:

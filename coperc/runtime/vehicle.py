@@ -57,8 +57,12 @@ class Outgoing:
 class VehicleNode:
     """One CAV slot of a scenario: its camera rig, renderer and TVB model."""
 
-    def __init__(self, scenario: Scenario, model: Checkpoint, run_id: str, slot: int, is_ego: bool) -> None:
-        self.scenario, self.run_id, self.slot, self.is_ego = scenario, run_id, slot, is_ego
+    def __init__(self, scenario: Scenario, model: Checkpoint, run_id: str, slot: int, *, send_own: bool,
+                 send_levels: bool) -> None:
+        """`send_own`: this slot is (or may be) the ego, so it sends its exact outputs on the `own`
+        level; `send_levels`: it is a peer of some ego, so it sends one payload per bandwidth level."""
+        self.scenario, self.run_id, self.slot = scenario, run_id, slot
+        self.send_own, self.send_levels = send_own, send_levels
         self.model = model.model.eval()
         self.rig = CameraRig.from_config(scenario.cameras)
         self.renderer = Renderer(self.rig, scenario.cameras.max_distance, scenario.seed)
@@ -99,12 +103,12 @@ class VehicleNode:
                       pose=(float(pose[0, 3]), float(pose[1, 3]), float(yaw_of(pose))))
         out = Outgoing(frame.index, cav, timing_ms=timing)
         t0 = time.perf_counter()
-        if self.is_ego:
+        if self.send_own:
             for kind, array in ((PayloadKind.CANDIDATES, candidates), (PayloadKind.CONFIDENCE, fused)):
                 body = encode(array, _OWN_CODEC)
                 out.messages.append((kind, OWN_LEVEL, encode_message(
                     kind=kind, codec=_OWN_CODEC, shape=array.shape, body=body, **header)))
-        else:
+        if self.send_levels:
             array = candidates if self.kind == PayloadKind.CANDIDATES else fused
             for index, budget in enumerate(self.budgets):
                 decision = choose_representation(array, self.kind, budget)
