@@ -11,7 +11,8 @@ import signal
 import sys
 from pathlib import Path
 
-SPLIT_SEED_OFFSET = {"train": 0, "validate": 1000, "test": 2000}
+# Dataset splits never share traffic with each other nor with `coperc run` (the scenario's seed).
+SPLIT_SEED_OFFSET = {"train": 10000, "validate": 11000, "test": 12000}
 
 
 class UserError(Exception):
@@ -84,14 +85,14 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    """Train TVB or the CVT baseline on an OPV2V-layout dataset."""
+    """Train TVB, the CVT baseline or a cooperative TVB (--fusion) on an OPV2V-layout dataset."""
     from coperc.data.opv2v import DatasetError
     from coperc.models.checkpoint import CheckpointError
     from coperc.train import TrainConfigError, load_train_config, train
 
     device = _device(args.device)
     try:
-        config = load_train_config(args.config)
+        config = load_train_config(args.config, {"fusion": args.fusion, "init_from": args.init_from})
         best = train(config, args.data, args.out, resume=args.resume, device=device)
     except (TrainConfigError, DatasetError, CheckpointError) as exc:
         raise UserError(str(exc)) from None
@@ -265,8 +266,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--split", choices=sorted(SPLIT_SEED_OFFSET), default="train",
                    help="split folder (default train)")
     p.add_argument("--seed", type=_non_negative, default=None,
-                   help="traffic and appearance seed (default: the scenario's seed, +1000 for "
-                        "validate, +2000 for test, so splits never share traffic)")
+                   help="traffic and appearance seed (default: the scenario's seed +10000 for train, "
+                        "+11000 for validate, +12000 for test, so that splits never share traffic with "
+                        "each other or with `coperc run`, which simulates the scenario's own seed)")
     p.add_argument("--stride", type=_positive, default=1,
                    help="keep every STRIDE-th simulated frame (default 1)")
     p.set_defaults(run=cmd_dataset)
@@ -283,12 +285,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="train TVB or the CVT baseline on an OPV2V-layout dataset",
                        description="Train the model a training config (configs/*.yaml) describes on "
                                    "DATA/train, validating on DATA/validate. OUT gets log.jsonl, "
-                                   "curves.png, last.pt (for --resume) and best.pt (weights to ship).")
+                                   "curves.png, last.pt (for --resume) and best.pt (weights to ship). "
+                                   "With --fusion, a cooperative TVB is trained on groups of CAVs "
+                                   "(by default the ego and up to 4 peers within 70 m) whose BEV features it fuses.")
     p.add_argument("--config", required=True, help="training config YAML (see configs/)")
     p.add_argument("--data", required=True, help="dataset root with train/ and validate/ splits")
     p.add_argument("--out", required=True, help="output folder for logs and checkpoints")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train (default cpu)")
+    p.add_argument("--fusion", default=None, metavar="NAME",
+                   help="train a cooperative TVB with this feature fusion: fcooper, attfuse, v2vnet or "
+                        "disconet (overrides the config's `fusion`)")
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="start from the weights of this TVB checkpoint (overrides the config's `init_from`)")
     p.set_defaults(run=cmd_train)
 
     p = sub.add_parser("eval", help="score a checkpoint: IoU (per frame and accumulated), ECE, GED^2",

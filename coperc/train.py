@@ -7,6 +7,13 @@ GPU. Every `val_every` steps the model is scored on the validate split; the out 
 log.jsonl (one JSON object per logged step), curves.png (loss and IoU), last.pt (weights,
 optimiser and step: what --resume reads) and best.pt (weights only, best validation mean IoU:
 the file to ship).
+
+Cooperative training: with `fusion` set (fcooper, attfuse, v2vnet, disconet) the model is a
+CooperativeTVB (kind "coop_tvb") trained on groups of CAVs (GroupsInMemory: each CAV of a
+timestamp takes a turn as ego in training, the first one is the ego in validation; up to
+`max_agents` within `comm_range_m`), scored on the ego's targets. `init_from` starts from the
+weights of a trained (single-agent) TVB checkpoint. The channel model (latency, loss, pose
+noise) is not applied during training: peers are seen at capture time with exact poses.
 """
 
 from __future__ import annotations
@@ -22,10 +29,13 @@ from typing import Any
 import torch
 import yaml
 
+from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
 from coperc.eval.evaluate import evaluate
+from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS, build_feature_fusion
 from coperc.models import checkpoint
 from coperc.models.config import PRESETS, ModelConfig
+from coperc.models.coop import CooperativeTVB
 from coperc.progress import progress
 
 
@@ -37,7 +47,7 @@ class TrainConfigError(ValueError):
 class TrainConfig:
     """What to train and how. `model` overrides fields of the ModelConfig preset `preset`."""
 
-    kind: str = "tvb"              # "tvb" or "cvt"
+    kind: str = "tvb"              # "tvb" or "cvt" ("coop_tvb" is kind "tvb" with `fusion` set)
     preset: str = "tvb"            # a name in coperc.models.config.PRESETS
     model: dict[str, Any] = field(default_factory=dict)
     steps: int = 2000
@@ -53,7 +63,23 @@ class TrainConfig:
     threads: int = 0               # torch CPU threads (0: leave torch's default)
     vehicle_target: str = "all"    # "visible": train the vehicle channel on the vehicles this CAV's
                                    # cameras see (a single car cannot know about hidden ones); "all":
-                                   # every vehicle in range. Validation always scores "all".
+                                   # every vehicle in range. Validation always scores "all". With
+                                   # `fusion`: the vehicles any CAV sees (the ego's visibility_corp).
+    fusion: str = ""               # feature fusion of a cooperative TVB ("" = single agent), one of
+                                   # coperc.fusion.learned.KNOWN_FEATURE_FUSIONS
+    fusion_options: dict[str, Any] = field(default_factory=dict)  # kwargs of build_feature_fusion
+    max_agents: int = 5            # agents per cooperative group, ego included
+    comm_range_m: float = 70.0     # peers farther from the ego than this are not in its group
+    init_from: str = ""            # checkpoint whose TVB weights the model starts from ("" = scratch)
+
+    @property
+    def model_kind(self) -> str:
+        """The checkpoint kind this run trains: "coop_tvb" when `fusion` is set, else `kind`."""
+        return CooperativeTVB.kind if self.fusion else self.kind
+
+    def fusion_spec(self) -> dict[str, Any] | None:
+        """The cooperative model's fusion as checkpoints store it, or None for a single-agent run."""
+        return {"name": self.fusion, "kwargs": dict(self.fusion_options)} if self.fusion else None
 
     def model_config(self) -> ModelConfig:
         """The ModelConfig this run trains."""
@@ -61,8 +87,12 @@ class TrainConfig:
             k: tuple(v) if isinstance(v, list) else v for k, v in self.model.items()})
 
 
-def load_train_config(path: str | Path) -> TrainConfig:
-    """Read a training YAML; every problem is a TrainConfigError naming the file and the key."""
+def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None) -> TrainConfig:
+    """Read a training YAML; every problem is a TrainConfigError naming the file and the key.
+
+    overrides: settings that replace the file's (the command line's --fusion, --init-from); a bad
+    one is named as "--<key>".
+    """
     path = Path(path)
     if not path.is_file():
         raise TrainConfigError(f"{path}: no such training config")
@@ -76,15 +106,32 @@ def load_train_config(path: str | Path) -> TrainConfig:
     unknown = sorted(set(doc) - set(fields))
     if unknown:
         raise TrainConfigError(f"{path}: unknown key(s) {unknown}; known: {sorted(fields)}")
+    overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
+    doc = {**doc, **overrides}
+
+    def where(key: str) -> str:
+        return f"--{key.replace('_', '-')}" if key in overrides else f"{path}: {key}"
+
     defaults = TrainConfig()
     for key, value in doc.items():
+        if key not in fields:
+            raise TrainConfigError(f"{where(key)}: unknown setting; known: {sorted(fields)}")
         expected = type(getattr(defaults, key))
         ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
         if not ok or isinstance(value, bool) != (expected is bool):
-            raise TrainConfigError(f"{path}: {key}: expected {expected.__name__}, got {value!r}")
+            raise TrainConfigError(f"{where(key)}: expected {expected.__name__}, got {value!r}")
     config = TrainConfig(**doc)
-    if config.kind not in checkpoint.MODELS:
-        raise TrainConfigError(f"{path}: kind: expected one of {sorted(checkpoint.MODELS)}, got {config.kind!r}")
+    if config.kind not in ("tvb", "cvt", CooperativeTVB.kind):
+        raise TrainConfigError(f"{path}: kind: expected one of ['coop_tvb', 'cvt', 'tvb'], got {config.kind!r}")
+    if config.fusion and config.fusion not in KNOWN_FEATURE_FUSIONS:
+        raise TrainConfigError(f"{where('fusion')}: unknown feature fusion {config.fusion!r}; known: "
+                               f"{', '.join(KNOWN_FEATURE_FUSIONS)}")
+    if config.kind == CooperativeTVB.kind and not config.fusion:
+        raise TrainConfigError(f"{path}: kind: coop_tvb needs `fusion` (one of {', '.join(KNOWN_FEATURE_FUSIONS)})")
+    if config.fusion and config.kind == "cvt":
+        raise TrainConfigError(f"{where('fusion')}: cooperative training is for TVB; kind is 'cvt'")
+    if config.max_agents < 1 or config.comm_range_m < 0:
+        raise TrainConfigError(f"{path}: max_agents must be >= 1 and comm_range_m >= 0")
     if config.preset not in PRESETS:
         raise TrainConfigError(f"{path}: preset: expected one of {sorted(PRESETS)}, got {config.preset!r}")
     if config.vehicle_target not in ("all", "visible"):
@@ -93,9 +140,14 @@ def load_train_config(path: str | Path) -> TrainConfig:
         if getattr(config, key) < 1:
             raise TrainConfigError(f"{path}: {key}: expected at least 1, got {getattr(config, key)}")
     try:
-        config.model_config()
+        model_config = config.model_config()
     except (TypeError, ValueError) as err:
         raise TrainConfigError(f"{path}: model: {err}") from None
+    if config.fusion:
+        try:
+            build_feature_fusion(config.fusion, model_config.embed_dim, **config.fusion_options)
+        except (TypeError, ValueError) as err:
+            raise TrainConfigError(f"{path}: fusion_options: {err}") from None
     return config
 
 
@@ -107,7 +159,7 @@ def learning_rate(config: TrainConfig, step: int) -> float:
     return config.lr * (0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * min(progress_, 1.0))))
 
 
-def check_grid(model_config: ModelConfig, split: SplitInMemory, where: str) -> None:
+def check_grid(model_config: ModelConfig, split: SplitInMemory | GroupsInMemory, where: str) -> None:
     """The dataset's BEV targets must have the model's grid size."""
     shape = tuple(split.bev.shape[-2:])
     if shape != (model_config.bev_height, model_config.bev_width):
@@ -149,12 +201,20 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     model_config = config.model_config()
-    train_split = SplitInMemory.load(data, "train")
-    val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
+    kind, coop = config.model_kind, bool(config.fusion)
+    train_split: SplitInMemory | GroupsInMemory
+    val_split: SplitInMemory | GroupsInMemory
+    if coop:
+        groups = {"max_agents": config.max_agents, "comm_range_m": config.comm_range_m}
+        train_split = GroupsInMemory.load(data, "train", egos="all", **groups)
+        val_split = GroupsInMemory.load(data, "validate", limit=config.val_limit or None, egos="first", **groups)
+    else:
+        train_split = SplitInMemory.load(data, "train")
+        val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
     check_grid(model_config, train_split, f"{data}/train")
     check_grid(model_config, val_split, f"{data}/validate")
 
-    model = checkpoint.build_model(config.kind, model_config).to(device)
+    model = checkpoint.build_model(kind, model_config, config.fusion_spec()).to(device)
     optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     log_path, last_path, best_path = out / "log.jsonl", out / "last.pt", out / "best.pt"
     step, best = 0, {"mean_iou_cvt": -1.0}
@@ -162,14 +222,17 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         if not last_path.is_file():
             raise TrainConfigError(f"--resume: {last_path} does not exist; start without --resume")
         saved = checkpoint.load(last_path, map_location=device)
-        if saved.config != model_config or saved.kind != config.kind:
-            raise TrainConfigError(f"--resume: {last_path} holds a different model than {config.kind} "
+        if saved.config != model_config or saved.kind != kind or saved.extra.get("fusion") != config.fusion_spec():
+            raise TrainConfigError(f"--resume: {last_path} holds a different model than {kind} "
                                    f"with this config; use a new --out")
         model.load_state_dict(saved.model.state_dict())
         optimiser.load_state_dict(saved.extra["optimizer"])
         step, best = int(saved.extra["step"]), dict(saved.extra["best"])
-    elif log_path.exists():
-        log_path.unlink()
+    else:
+        if config.init_from:
+            init_weights(model, config.init_from, device)
+        if log_path.exists():
+            log_path.unlink()
 
     generator = torch.Generator().manual_seed(config.seed + step)
     order = torch.randperm(len(train_split), generator=generator)
@@ -177,14 +240,14 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.startswith("cuda"))
     started = time.perf_counter()
     remaining = range(step, config.steps)
-    for step in progress(remaining, len(remaining), f"train {config.kind}", unit="steps",
+    for step in progress(remaining, len(remaining), f"train {kind}", unit="steps",
                          status=lambda: f"loss {last_loss:.3f}"):
         model.train()
         if cursor + config.batch_size > len(order):
             order, cursor = torch.randperm(len(train_split), generator=generator), 0
         batch = train_split.batch(order[cursor:cursor + config.batch_size], device)
         if config.vehicle_target == "visible":
-            batch["bev"][:, 0] *= batch["visibility"]
+            batch["bev"][:, 0] *= batch["visibility_corp" if coop else "visibility"]
         cursor += config.batch_size
         for group in optimiser.param_groups:
             group["lr"] = learning_rate(config, step)
@@ -215,6 +278,26 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
             plot_curves(log_path, out / "curves.png")
     (out / "best.json").write_text(json.dumps(best, indent=2) + "\n")
     return best
+
+
+def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:
+    """Start `model` from the checkpoint `path`: a TVB's weights go into a TVB or a CooperativeTVB's
+    base; a coop_tvb checkpoint with the same fusion fills a CooperativeTVB whole."""
+    saved = checkpoint.load(path, map_location=device)
+    source, target = saved.model, model
+    whole = (isinstance(source, CooperativeTVB) and isinstance(target, CooperativeTVB)
+             and source.fusion_spec() == target.fusion_spec())
+    if not whole:  # the TVB parts only
+        source = source.base if isinstance(source, CooperativeTVB) else source
+        target = target.base if isinstance(target, CooperativeTVB) else target
+    if type(source) is not type(target):
+        raise TrainConfigError(f"init_from: {path} holds a {saved.kind} model, which cannot start a "
+                               f"{getattr(model, 'kind', type(model).__name__)} model")
+    try:
+        target.load_state_dict(source.state_dict())
+    except RuntimeError as err:
+        raise TrainConfigError(f"init_from: {path}: its weights do not fit this run's model config "
+                               f"({' '.join(str(err).split())[:400]})") from None
 
 
 def _append(path: Path, row: dict[str, Any]) -> None:

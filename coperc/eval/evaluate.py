@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 import torch
 
+from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
 from coperc.eval.metrics import IoUAccumulator, generalised_energy_distance
 from coperc.eval.pictures import colour_bev, label
@@ -20,6 +21,9 @@ from coperc.models.config import NUM_CLASSES
 from coperc.progress import progress
 
 CLASS_NAMES = ("vehicle", "drivable", "lane")
+# what a model reads from a batch: a single agent's cameras, plus the group keys of a cooperative batch
+INPUT_KEYS = ("images", "intrinsics", "cam_to_ego")
+GROUP_KEYS = ("present", "agent_to_ego")
 
 
 @dataclass
@@ -81,14 +85,17 @@ def finite_or_none(value: float) -> float | None:
 @torch.inference_mode()
 def predict(model: torch.nn.Module, batch: dict[str, torch.Tensor], samples: int | None,
             generator: torch.Generator | None) -> dict[str, torch.Tensor]:
-    """Fused probabilities (B, 3, H, W), candidate probabilities (B, N, 3, H, W), uncertainty."""
-    inputs = {k: batch[k] for k in ("images", "intrinsics", "cam_to_ego")}
+    """Fused probabilities (B, 3, H, W), candidate probabilities (B, N, 3, H, W), uncertainty.
+
+    A cooperative batch (GroupsInMemory) also hands the model "present" and "agent_to_ego"; the
+    outputs are the ego's."""
+    inputs = {k: batch[k] for k in INPUT_KEYS + GROUP_KEYS if k in batch}
     out = model(inputs) if model.kind == "cvt" else model(inputs, samples=samples, generator=generator)
     return {"fused": torch.sigmoid(out["fused"]).float(), "candidates": torch.sigmoid(out["candidates"]).float(),
             "uncertainty": out["uncertainty"].float()}
 
 
-def evaluate(model: torch.nn.Module, split: SplitInMemory, *, samples: int | None = None,
+def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, samples: int | None = None,
              batch_size: int = 8, seed: int = 0, device: str = "cpu", diversity: bool = True,
              label_text: str = "eval") -> dict[str, object]:
     """Every figure of `model` on `split` (eval mode; the model is left in eval mode)."""

@@ -7,7 +7,9 @@
 
 from coperc.models.checkpoint import Checkpoint, CheckpointError, build_model, load, save
 from coperc.models.config import PRESETS, ModelConfig
+from coperc.models.coop import CooperativeTVB
 from coperc.models.cvt import CVT
 from coperc.models.tvb import TVB
 
-__all__ = ["CVT", "PRESETS", "TVB", "Checkpoint", "CheckpointError", "ModelConfig", "build_model", "load", "save"]
+__all__ = ["CVT", "PRESETS", "TVB", "Checkpoint", "CheckpointError", "CooperativeTVB", "ModelConfig", "build_model",
+           "load", "save"]

@@ -71,9 +71,18 @@ class TVB(nn.Module):
         (B, 3, Hb, Wb) the std of the candidates' probabilities; with "bev" also "posterior"
         (B, 1, 3, Hb, Wb) logits decoded from the posterior sample and "losses" (see losses.py).
         """
+        x = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
+        return self.decode(x, batch, samples, step, generator)
+
+    def decode(self, x: torch.Tensor, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
+               generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
+        """Everything after the encoder: BEV features x (B, C, h, w) on `config.query_grid` -> `forward`'s outputs.
+
+        batch is read only for the optional targets "bev" and "visibility"; CooperativeTVB calls
+        this on the fused features of several agents.
+        """
         cfg = self.config
         n = samples or (cfg.train_samples if self.training else cfg.samples)
-        x = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
         prior_features, mu_p, log_sigma_p = self.prior(x)
         features = self.decoder(prior_features[-1], prior_features[-2::-1])
         candidates = self.head(features, gaussian_sample(mu_p, log_sigma_p, n, generator))

@@ -1,0 +1,232 @@
+"""CooperativeTVB (TVB + learned feature fusion), GroupsInMemory and `coperc train --fusion`.
+
+Tiny configs and 48x64 images keep the file fast on one CPU thread."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+
+from coperc.cli import main
+from coperc.config import load_scenario
+from coperc.data.groups import GroupsInMemory
+from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS
+from coperc.geometry import pose_matrix
+from coperc.models import PRESETS, CheckpointError, CooperativeTVB, ModelConfig, build_model, load, save
+from coperc.models.tvb import TVB
+from coperc.sim.camera import CameraRig
+
+torch.set_num_threads(1)
+
+ROOT = Path(__file__).resolve().parents[1]
+IMAGE_HW = (48, 64)
+TINY = dataclasses.replace(
+    PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0, backbone_widths=(8, 8, 16, 16),
+    embed_dim=16, heads=2, decoder_channels=(8, 8), latent_channels=(8, 8, 8), head_channels=8, baf_hidden=8,
+    samples=3, train_samples=2)
+FUSION_KW = {"attfuse": {"heads": 2}, "v2vnet": {"rounds": 2}}
+# peers a few metres and a fraction of a radian from the ego: their 64 m x 64 m views overlap its own
+POSES = [[(0.0, 0.0, 0.0), (6.0, -4.0, 0.3), (-10.0, 8.0, -0.5)],
+         [(0.0, 0.0, 0.0), (-8.0, 2.0, 2.0), (12.0, 6.0, 0.2)]]
+
+
+def _tvb() -> TVB:
+    torch.manual_seed(0)
+    return TVB.from_config(TINY).eval()
+
+
+def _coop(name: str, tvb: TVB | None = None) -> CooperativeTVB:
+    torch.manual_seed(1)
+    return CooperativeTVB.from_tvb(tvb or _tvb(), name, **FUSION_KW.get(name, {})).eval()
+
+
+def _group_batch(seed: int = 0, agents: int = 3, targets: bool = False) -> dict[str, torch.Tensor]:
+    """B = 2 groups of `agents` CAVs with the demo scenario's rig, every agent present."""
+    cams = load_scenario(ROOT / "scenarios" / "intersection.yaml").cameras
+    rig = CameraRig.from_config(cams)
+    k = torch.tensor(rig.K, dtype=torch.float32)
+    k[:, 0] *= IMAGE_HW[1] / cams.width
+    k[:, 1] *= IMAGE_HW[0] / cams.height
+    g = torch.Generator().manual_seed(seed)
+    b, n = 2, rig.count
+    out = {"images": torch.rand(b, agents, n, 3, *IMAGE_HW, generator=g),
+           "intrinsics": k.expand(b, agents, -1, -1, -1).clone(),
+           "cam_to_ego": torch.tensor(rig.cam_to_vehicle, dtype=torch.float32).expand(b, agents, -1, -1, -1).clone(),
+           "present": torch.ones(b, agents, dtype=torch.bool),
+           "agent_to_ego": torch.tensor(np.array([[pose_matrix(*p) for p in row[:agents]] for row in POSES]),
+                                        dtype=torch.float32)}
+    if targets:
+        out["bev"] = (torch.rand(b, 3, 32, 32, generator=g) > 0.7).float()
+        out["visibility"] = (torch.rand(b, 32, 32, generator=g) > 0.2).float()
+    return out
+
+
+def _run(model, batch, seed: int = 7):
+    return model(batch, generator=torch.Generator().manual_seed(seed))
+
+
+@pytest.mark.parametrize("name", KNOWN_FEATURE_FUSIONS)
+def test_shapes_losses_and_order_invariance(name):
+    model = _coop(name)
+    batch = _group_batch()
+    with torch.no_grad():
+        out = _run(model, batch)
+        assert out["candidates"].shape == (2, 3, 3, 32, 32)
+        assert out["fused"].shape == out["uncertainty"].shape == (2, 3, 32, 32)
+        assert all(torch.isfinite(v).all() for v in out.values())
+        # the peers (agents 1..) permuted together with everything that belongs to them
+        order = torch.tensor([0, 2, 1])
+        swapped = {k: v[:, order] for k, v in batch.items()}
+        again = _run(model, swapped)
+        for key in ("candidates", "fused", "uncertainty"):
+            torch.testing.assert_close(again[key], out[key], atol=1e-5, rtol=1e-5)
+        model.train()
+        trained = _run(model, _group_batch(targets=True))
+    assert trained["candidates"].shape == (2, 2, 3, 32, 32)  # train_samples
+    assert trained["posterior"].shape == (2, 1, 3, 32, 32) and torch.isfinite(trained["losses"]["total"])
+
+
+@pytest.mark.parametrize("name", KNOWN_FEATURE_FUSIONS)
+def test_absent_slots_are_ignored(name):
+    model = _coop(name)
+    batch = _group_batch()
+    batch["present"][:, 2] = False
+    with torch.no_grad():
+        out = _run(model, batch)
+        junk = {k: v.clone() for k, v in batch.items()}
+        junk["images"][:, 2] = float("nan")  # never encoded
+        junk["intrinsics"][:, 2] = torch.eye(3) * 3.0
+        junk["agent_to_ego"][:, 2] = torch.tensor(pose_matrix(1.0, 2.0, 0.7), dtype=torch.float32)
+        other = _run(model, junk)
+        fewer = _run(model, {k: v[:, :2] for k, v in batch.items()})
+    for key in ("candidates", "fused"):
+        assert torch.equal(other[key], out[key])
+        torch.testing.assert_close(fewer[key], out[key], atol=1e-5, rtol=1e-5)
+
+
+def test_ego_alone_with_fcooper_is_the_single_agent_tvb():
+    tvb = _tvb()
+    model = _coop("fcooper", tvb)
+    group = _group_batch(agents=3, targets=True)
+    group["present"][:, 1:] = False
+    single = {k: group[k][:, 0] for k in ("images", "intrinsics", "cam_to_ego")}
+    single |= {k: group[k] for k in ("bev", "visibility")}
+    with torch.no_grad():
+        want = _run(tvb, single)
+        for got in (_run(model, group), _run(model, single)):  # a single-agent batch is an ego alone
+            for key in ("candidates", "fused", "uncertainty"):
+                assert torch.equal(got[key], want[key]), key
+            # the posterior path sums in another order: the encoder's x is channels-last, the fused x is not
+            torch.testing.assert_close(got["posterior"], want["posterior"], atol=1e-6, rtol=0)
+            torch.testing.assert_close(got["losses"]["total"], want["losses"]["total"], atol=1e-6, rtol=1e-6)
+    # from_tvb copied the weights: training the copy leaves the original alone
+    before = {k: v.clone() for k, v in tvb.state_dict().items()}
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(1.0)
+    assert all(torch.equal(v, tvb.state_dict()[k]) for k, v in before.items())
+
+
+def test_a_few_adam_steps_lower_the_loss():
+    model = _coop("attfuse").train()
+    batch = _group_batch(seed=3, agents=2, targets=True)
+    optimiser = torch.optim.Adam(model.parameters(), lr=3e-3)
+    losses = []
+    for _ in range(20):
+        loss = _run(model, batch, seed=11)["losses"]["total"]
+        optimiser.zero_grad()
+        loss.backward()
+        optimiser.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-3:]) < 0.9 * np.mean(losses[:3])
+
+
+def test_checkpoint_round_trip_and_clear_errors(tmp_path):
+    model = _coop("v2vnet")
+    path = tmp_path / "coop.pt"
+    save(path, model, model.config, {"step": 3})
+    back = load(path)
+    assert back.kind == "coop_tvb" and isinstance(back.model, CooperativeTVB)
+    assert back.extra["fusion"] == {"name": "v2vnet", "kwargs": {"rounds": 2}} and back.extra["step"] == 3
+    assert back.model.fusion_net.rounds == 2
+    batch = _group_batch()
+    with torch.no_grad():
+        assert torch.equal(_run(back.model, batch)["fused"], _run(model, batch)["fused"])
+    assert isinstance(build_model("coop_tvb", TINY, "disconet"), CooperativeTVB)
+    with pytest.raises(ValueError, match="needs its feature fusion named"):
+        build_model("coop_tvb", TINY)
+
+    data = torch.load(path, weights_only=True)
+    for fusion, message in ((None, "needs its feature fusion named"), ({"name": "magic"}, "unknown feature fusion")):
+        data["extra"]["fusion"] = fusion
+        torch.save(data, path)
+        with pytest.raises(CheckpointError, match=message):
+            load(path)
+
+
+# --- groups in memory and `coperc train --fusion` -------------------------------------------
+
+TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbone_widths": [8, 8, 16, 16],
+              "embed_dim": 16, "heads": 2, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
+              "head_channels": 8}
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("data")
+    doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
+    doc["env"]["config"]["controlled_vehicles"] = 2
+    doc["cavs"]["count"] = 2
+    doc["cameras"].update(width=64, height=48)
+    doc["bev"] = {"cells": 32, "resolution": 2.0}
+    scenario = root / "tiny.yaml"
+    scenario.write_text(yaml.safe_dump(doc))
+    for split, frames in (("train", 2), ("validate", 1)):
+        assert main(["dataset", str(scenario), "--frames", str(frames), "--out", str(root / "ds"),
+                     "--split", split]) == 0
+    return root / "ds"
+
+
+def test_groups_in_memory(tiny_data):
+    # the two CAVs start about 75 m apart: out of the default 70 m range, within 100 m
+    alone = GroupsInMemory.load(tiny_data, "train", egos="all")
+    assert len(alone) == 4 and not alone.present[:, 1:].any()
+    groups = GroupsInMemory.load(tiny_data, "train", egos="all", comm_range_m=100.0)
+    assert len(groups) == 4 and groups.max_agents == 5 and len(groups.images) == 4  # each CAV sample stored once
+    assert groups.present[:, :2].all() and not groups.present[:, 2:].any()
+    batch = groups.batch(torch.arange(3))
+    assert batch["images"].shape[:3] == (3, 2, groups.images.shape[1]) and batch["images"].dtype == torch.float32
+    assert batch["present"].shape == (3, 2) and batch["agent_to_ego"].shape == (3, 2, 4, 4)
+    assert batch["bev"].shape == (3, 3, 32, 32) and batch["visibility"].shape == (3, 32, 32)
+    torch.testing.assert_close(batch["agent_to_ego"][:, 0], torch.eye(4).expand(3, 4, 4))
+    assert groups.batch(torch.arange(3), trim=False)["images"].shape[1] == 5
+    assert len(GroupsInMemory.load(tiny_data, "train", limit=1)) == 1
+
+
+def test_train_with_fusion_writes_a_coop_checkpoint(tiny_data, tmp_path, capsys):
+    doc = {"kind": "tvb", "preset": "tvb", "model": TINY_MODEL, "steps": 2, "batch_size": 2, "val_every": 2,
+           "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0}
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    start = tmp_path / "single.pt"
+    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **TINY_MODEL}))
+    save(start, single, single.config)
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "fcooper", "--init-from", str(start)]) == 0
+    best = load(out / "best.pt")
+    assert best.kind == "coop_tvb" and best.extra["fusion"]["name"] == "fcooper"
+    assert best.extra["train_config"]["fusion"] == "fcooper" and best.config.bev_height == 32
+
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "telepathy"]) == 2
+    err = capsys.readouterr().err
+    assert "--fusion: unknown feature fusion 'telepathy'" in err and "fcooper" in err
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "attfuse", "--init-from", str(tmp_path / "missing.pt")]) == 2
+    assert "checkpoint not found" in capsys.readouterr().err
