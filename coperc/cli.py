@@ -122,6 +122,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
         split = SplitInMemory.load(args.data, args.split, limit=args.limit)
     except (DatasetError, CheckpointError) as exc:
         raise UserError(str(exc)) from None
+    if args.fuse == "mean":
+        from coperc.models.baf import MeanFusion
+
+        if models[0].kind == "cvt":
+            raise UserError("--fuse mean: a CVT checkpoint has no candidates to fuse")
+        models[0].model.fusion = MeanFusion()  # the ablation: candidates averaged instead of BAF
     grid = tuple(split.bev.shape[-2:])
     for ckpt, path in zip(models, [args.checkpoint, args.baseline]):
         if grid != (ckpt.config.bev_height, ckpt.config.bev_width):
@@ -129,7 +135,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
                             f"{args.data}/{args.split} has {grid[0]}x{grid[1]}")
     drivable = split.bev[:, 1].flatten(1).float().mean(1)
     # Predicting "road everywhere" scores IoU = road fraction: the bar a model must clear.
-    report = {"data": str(args.data), "split": args.split, "samples": args.samples, "models": {},
+    report = {"data": str(args.data), "split": args.split, "samples": args.samples, "fuse": args.fuse, "models": {},
               "trivial_all_road_iou": {"opv2v": float(drivable.mean()), "cvt": float(split.bev[:, 1].float().mean())}}
     print(f"trivial all-road drivable IoU: per-frame {report['trivial_all_road_iou']['opv2v']:.3f}, "
           f"accumulated {report['trivial_all_road_iou']['cvt']:.3f}")
@@ -315,6 +321,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pictures", default=None, help="folder for BEV pictures (ground truth, CVT, candidates, fused, uncertainty)")
     p.add_argument("--pictures-count", type=_positive, default=6, help="how many samples to draw (default 6)")
     p.add_argument("--limit", type=_positive, default=None, help="score only the first LIMIT samples")
+    p.add_argument("--fuse", choices=("model", "mean"), default="model",
+                   help="how TVB fuses its candidates: as trained (BAF), or their plain mean (the ablation)")
     p.add_argument("--seed", type=_non_negative, default=0, help="seed of the latent draws (default 0)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default cpu)")
     p.set_defaults(run=cmd_eval)

@@ -68,6 +68,12 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
     assert "ged2" in figures
     assert len(list(pictures.glob("*.png"))) == 1
 
+    # The BAF-versus-mean ablation at inference: same weights, candidates averaged.
+    mean_report = tmp_path / "eval-mean.json"
+    assert main(["eval", str(out / "best.pt"), "--data", str(tiny_data), "--samples", "3", "--fuse", "mean",
+                 "--json", str(mean_report)]) == 0
+    assert json.loads(mean_report.read_text())["fuse"] == "mean"
+
 
 def test_resume_with_another_model_is_refused(tiny_data, tmp_path, capsys):
     out = tmp_path / "run"
