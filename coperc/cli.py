@@ -335,7 +335,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "plots/ and pictures/.")
     p.add_argument("scenario", metavar="SCENARIO", help="scenario YAML file")
     p.add_argument("--out", default=None, help="run folder (default runs/<scenario>-<time>)")
-    p.add_argument("--frames", type=_positive, default=60, help="frames to simulate (default 60)")
+    p.add_argument("--frames", type=_positive, default=100, help="frames to simulate (default 100, 10 s of traffic)")
     p.add_argument("--seed", type=_non_negative, default=None, help="override the scenario's seed")
     p.add_argument("--connect", default=None, metavar="ENDPOINT",
                    help="join a Zenoh router at ENDPOINT (tcp/HOST:PORT) instead of the embedded loopback bus")
