@@ -30,8 +30,8 @@ def main(argv: list[str] | None = None) -> int:
     scn = load_scenario(args.scenario)
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
-    world = World(scn)
-    with Bus(protocol.bus_config(args)) as bus:
+    with Bus(protocol.bus_config(args)) as bus:  # listen first: the others are dialling already
+        world = World(scn)
         bus.declare_liveliness("world", 0)
         acked = {"frame": -1}
 

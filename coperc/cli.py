@@ -190,7 +190,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     bar = ProgressBar(args.frames, f"run {scn.name}", unit="frames")
     try:
         report = run(scn, args.scenario, out, args.frames, connect=args.connect, threads=args.threads,
-                     on_progress=lambda d, t: bar.update(d))
+                     every_ego=args.every_ego, on_progress=lambda d, t: bar.update(d))
     except (RunError, CheckpointError, BusError) as exc:
         raise UserError(str(exc)) from None
     finally:
@@ -341,6 +341,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="join a Zenoh router at ENDPOINT (tcp/HOST:PORT) instead of the embedded loopback bus")
     p.add_argument("--threads", type=_positive, default=1,
                    help="torch threads per agent process (default 1: the agents outnumber the cores)")
+    p.add_argument("--every-ego", action="store_true",
+                   help="score every CAV as ego in turn, figures pooled (default: only the scenario's cavs.ego)")
     p.set_defaults(run=cmd_run)
 
     p = sub.add_parser("agent", help="start one agent (world, vehicle or ego) by hand",

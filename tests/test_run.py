@@ -165,7 +165,9 @@ def test_killed_vehicle_and_fuzzed_messages_do_not_stop_the_run(tmp_path):
     thread = threading.Thread(target=go)
     thread.start()
     junk = _junk(run_id)
-    with Bus(BusConfig.member(run_id, f"tcp/127.0.0.1:{port}")) as bus:
+    # The world agent may take a while to listen on a loaded machine: dial patiently.
+    member = dataclasses.replace(BusConfig.member(run_id, f"tcp/127.0.0.1:{port}"), connect_timeout_s=120)
+    with Bus(member) as bus:
         progress = bus.subscribe(protocol.progress_key(run_id), maxsize=256)
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and thread.is_alive():

@@ -8,6 +8,7 @@ and progress) is small UTF-8 JSON defined here. Nothing is unpickled.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 from typing import Any
 
@@ -99,9 +100,12 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     """The bus configuration the common arguments describe."""
     if args.listen:
         return BusConfig(run_id=args.run, listen=(args.listen,))
+    # Agents start together, and the hub may take a while to listen on a loaded machine.
     if args.client:
-        return BusConfig.joining(args.run, args.connect, mode="client")
-    return BusConfig.member(args.run, args.connect)
+        config = BusConfig.joining(args.run, args.connect, mode="client")
+    else:
+        config = BusConfig.member(args.run, args.connect)
+    return dataclasses.replace(config, connect_timeout_s=STARTUP_TIMEOUT_S)
 
 
 def limit_threads(threads: int) -> None:

@@ -7,6 +7,7 @@ hand: a fresh interpreter (spawned, never forked), its own torch threads, its ow
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import secrets
 import socket
@@ -108,7 +109,7 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     run_id = run_id or secrets.token_hex(4)
     if connect:
         world_where, member_where = ["--connect", connect, "--client"], ["--connect", connect, "--client"]
-        watcher = BusConfig.joining(run_id, connect)
+        watcher = dataclasses.replace(BusConfig.joining(run_id, connect), connect_timeout_s=protocol.STARTUP_TIMEOUT_S)
     else:
         port = port or free_port()
         try:
@@ -117,7 +118,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
             raise RunError(f"port {port} on 127.0.0.1 is not free for the bus ({err})") from None
         hub = BusConfig.hub(run_id, port=port)
         world_where, member_where = ["--listen", hub.hub_endpoint], ["--connect", hub.hub_endpoint]
-        watcher = BusConfig.member(run_id, hub.hub_endpoint)
+        watcher = dataclasses.replace(BusConfig.member(run_id, hub.hub_endpoint),
+                                      connect_timeout_s=protocol.STARTUP_TIMEOUT_S)
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
