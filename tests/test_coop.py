@@ -171,27 +171,6 @@ def test_checkpoint_round_trip_and_clear_errors(tmp_path):
 
 # --- groups in memory and `coperc train --fusion` -------------------------------------------
 
-TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbone_widths": [8, 8, 16, 16],
-              "embed_dim": 16, "heads": 2, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
-              "head_channels": 8}
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("data")
-    doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
-    doc["env"]["config"]["controlled_vehicles"] = 2
-    doc["cavs"]["count"] = 2
-    doc["cameras"].update(width=64, height=48)
-    doc["bev"] = {"cells": 32, "resolution": 2.0}
-    scenario = root / "tiny.yaml"
-    scenario.write_text(yaml.safe_dump(doc))
-    for split, frames in (("train", 2), ("validate", 1)):
-        assert main(["dataset", str(scenario), "--frames", str(frames), "--out", str(root / "ds"),
-                     "--split", split]) == 0
-    return root / "ds"
-
-
 def test_groups_in_memory(tiny_data):
     # the two CAVs start about 75 m apart: out of the default 70 m range, within 100 m
     alone = GroupsInMemory.load(tiny_data, "train", egos="all")
@@ -208,13 +187,13 @@ def test_groups_in_memory(tiny_data):
     assert len(GroupsInMemory.load(tiny_data, "train", limit=1)) == 1
 
 
-def test_train_with_fusion_writes_a_coop_checkpoint(tiny_data, tmp_path, capsys):
-    doc = {"kind": "tvb", "preset": "tvb", "model": TINY_MODEL, "steps": 2, "batch_size": 2, "val_every": 2,
+def test_train_with_fusion_writes_a_coop_checkpoint(tiny_data, tiny_model, tmp_path, capsys):
+    doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 2, "batch_size": 2, "val_every": 2,
            "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0}
     config = tmp_path / "train.yaml"
     config.write_text(yaml.safe_dump(doc))
     start = tmp_path / "single.pt"
-    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **TINY_MODEL}))
+    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **tiny_model}))
     save(start, single, single.config)
     out = tmp_path / "run"
     assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),

@@ -14,38 +14,17 @@ from coperc.models.checkpoint import load
 from coperc.train import TrainConfigError, learning_rate, load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbone_widths": [8, 8, 16, 16],
-              "embed_dim": 16, "heads": 2, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
-              "head_channels": 8}
-
-
-@pytest.fixture(scope="module")
-def tiny_data(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("data")
-    doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
-    doc["env"]["config"]["controlled_vehicles"] = 2
-    doc["cavs"]["count"] = 2
-    doc["cameras"].update(width=64, height=48)
-    doc["bev"] = {"cells": 32, "resolution": 2.0}
-    scenario = root / "tiny.yaml"
-    scenario.write_text(yaml.safe_dump(doc))
-    for split, frames in (("train", 3), ("validate", 1), ("test", 1)):
-        assert main(["dataset", str(scenario), "--frames", str(frames), "--out", str(root / "ds"),
-                     "--split", split]) == 0
-    return root / "ds"
-
-
-def _config(tmp_path: Path, **overrides) -> Path:
-    doc = {"kind": "tvb", "preset": "tvb", "model": TINY_MODEL, "steps": 3, "batch_size": 2,
+def _config(tmp_path: Path, model: dict, **overrides) -> Path:
+    doc = {"kind": "tvb", "preset": "tvb", "model": model, "steps": 3, "batch_size": 2,
            "val_every": 2, "warmup_steps": 1, "threads": 1, **overrides}
     path = tmp_path / "train.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
 
 
-def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
+def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tiny_model, tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["train", "--config", str(_config(tmp_path)), "--data", str(tiny_data), "--out", str(out)]) == 0
+    assert main(["train", "--config", str(_config(tmp_path, tiny_model)), "--data", str(tiny_data), "--out", str(out)]) == 0
     rows = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows if r["split"] == "validate"] == [2, 3]
     assert cv2.imread(str(out / "curves.png")) is not None
@@ -53,7 +32,7 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
     assert best.kind == "tvb" and best.config.bev_height == 32 and "optimizer" not in best.extra
     assert load(out / "last.pt").extra["step"] == 3
 
-    longer = _config(tmp_path, steps=5)
+    longer = _config(tmp_path, tiny_model, steps=5)
     assert main(["train", "--config", str(longer), "--data", str(tiny_data), "--out", str(out), "--resume"]) == 0
     assert load(out / "last.pt").extra["step"] == 5
     steps = [json.loads(line)["step"] for line in (out / "log.jsonl").read_text().splitlines()]
@@ -75,11 +54,11 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tmp_path, capsys):
     assert json.loads(mean_report.read_text())["fuse"] == "mean"
 
 
-def test_resume_with_another_model_is_refused(tiny_data, tmp_path, capsys):
+def test_resume_with_another_model_is_refused(tiny_data, tiny_model, tmp_path, capsys):
     out = tmp_path / "run"
-    assert main(["train", "--config", str(_config(tmp_path, steps=1, val_every=1)), "--data", str(tiny_data),
+    assert main(["train", "--config", str(_config(tmp_path, tiny_model, steps=1, val_every=1)), "--data", str(tiny_data),
                  "--out", str(out)]) == 0
-    other = _config(tmp_path, steps=2, model={**TINY_MODEL, "latent_dim": 3})
+    other = _config(tmp_path, {**tiny_model, "latent_dim": 3}, steps=2)
     assert main(["train", "--config", str(other), "--data", str(tiny_data), "--out", str(out), "--resume"]) == 2
     assert "different model" in capsys.readouterr().err
 
