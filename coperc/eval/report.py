@@ -49,9 +49,13 @@ HOW_TO_READ = (
     "CVT-style figures in results.csv instead sum the counts over all frames first. "
     "\"ego\" is the ego vehicle alone, without anything received, and is the reference every "
     "fusion strategy should beat. Bytes are on-the-wire bytes per message (one message per "
-    "CAV link per frame), including the 96-byte header; delivered/late/lost count messages "
-    "that arrived in time, arrived after the frame's deadline, or never arrived. A \"—\" "
-    "means the value is missing (nothing was sent, or the metric is undefined)."
+    "CAV link per frame), including the 96-byte header. Delivered counts messages that "
+    "arrived; late ones (a subset) arrived after the next frame had begun, so they were fused a "
+    "frame or more later, warped from where their sender was; lost ones the link dropped; out "
+    "of range ones travelled farther than the communication range; not sent counts frames "
+    "where no representation fitted the budget. A message that fills a frame's whole budget "
+    "takes a whole frame to transmit, so it arrives late. A \"—\" means the value is missing "
+    "(nothing was sent, or the metric is undefined)."
 )
 
 
@@ -461,8 +465,10 @@ def _sweep_section(results, sweep: str) -> list[str]:
             continue
         body.append([lab, _bytes_str(row.get("bytes_per_frame")), _codecs_str(row),
                      _int_or_missing(row.get("delivered")), _int_or_missing(row.get("late")),
-                     _int_or_missing(row.get("lost"))])
-    lines += _md_table([sweep, "bytes/frame", "codec(s)", "delivered", "late", "lost"], body) + [""]
+                     _int_or_missing(row.get("lost")), _int_or_missing(row.get("out_of_range")),
+                     _int_or_missing(row.get("not_sent"))])
+    lines += _md_table([sweep, "bytes/frame", "codec(s)", "delivered", "late", "lost", "out of range",
+                        "not sent (nothing fit)"], body) + [""]
     return lines
 
 
