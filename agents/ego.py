@@ -42,7 +42,7 @@ def build_parser() -> argparse.ArgumentParser:
 class Inbox:
     """Everything received so far, validated, indexed by frame."""
 
-    def __init__(self, bus: Bus, run: str, slots: int) -> None:
+    def __init__(self, bus: Bus, run: str) -> None:
         self.run = run
         self.frames = bus.subscribe(keys.world(run), maxsize=64, on_full="drop_newest")
         self.payloads = bus.subscribe(keys.payload(run) + "/*", maxsize=8192, on_full="drop_newest")
@@ -55,7 +55,8 @@ class Inbox:
         self.bytes = 0
         self.count = 0
         self.lost: dict[int, float] = {}          # slot -> monotonic time its liveliness went away
-        self.timing: Counter = Counter()
+        self.timing: Counter = Counter()       # summed over the vehicle reports that carry timing
+        self.timed_reports = 0
         bus.watch_liveliness(self._on_liveliness, role="vehicle")
 
     def _on_liveliness(self, event) -> None:
@@ -96,8 +97,10 @@ class Inbox:
                 self.malformed["report"] += 1
                 continue
             self.report[(int(doc["frame"]), int(doc["slot"]))] = doc
-            for name, value in doc.get("timing_ms", {}).items():
-                self.timing[name] += float(value)
+            if "timing_ms" in doc:
+                self.timed_reports += 1
+                for name, value in doc["timing_ms"].items():
+                    self.timing[name] += float(value)
         return got
 
     def complete(self, index: int, slots: int) -> bool:
@@ -142,7 +145,7 @@ def main(argv: list[str] | None = None) -> int:
     last_cav: dict[int, int] = {}  # slot -> the vehicle it drove last
     first_cavs: list[int] = []     # the CAVs' vehicle ids at the first frame
     with Bus(protocol.bus_config(args), max_message_bytes=MAX_BODY_BYTES + 4096) as bus:
-        inbox = Inbox(bus, args.run, slots)
+        inbox = Inbox(bus, args.run)
         bus.declare_liveliness("ego", 0)
         ack = bus.publisher(protocol.ack_key(args.run))
         for index in range(args.frames):
@@ -171,10 +174,10 @@ def main(argv: list[str] | None = None) -> int:
                 own = inbox.messages[(index, ego_cav)]
                 received = {cav: {k: m for k, m in levels.items() if not k.startswith(OWN_LEVEL)}
                             for (f, cav), levels in inbox.messages.items() if f == index and cav != ego_cav}
-                fused = node.step(frame, ego_cav, own[f"{OWN_LEVEL}/candidates"].array,
-                                  own[f"{OWN_LEVEL}/confidence"].array, received)
+                target, fused = node.step(frame, ego_cav, own[f"{OWN_LEVEL}/candidates"].array,
+                                          own[f"{OWN_LEVEL}/confidence"].array, received)
                 if index in picture_frames and slot == ego_slot:
-                    pictures.append(_picture(out, index, fused))
+                    pictures.append(_picture(out, index, target, fused))
             inbox.forget(index)
             ack.put(protocol.dump({"frame": index}))
             bus.put(protocol.progress_key(args.run), protocol.dump({"frame": index, "frames": args.frames}))
@@ -189,8 +192,9 @@ def main(argv: list[str] | None = None) -> int:
             "bus": {"messages": inbox.count, "bytes": inbox.bytes, "malformed": sum(inbox.malformed.values()),
                     "malformed_by_reason": dict(inbox.malformed), "latency_ms": _stats(inbox.latency_ms)},
             "faults": faults, "pictures": pictures,
-            "timing": {**{k: v / max(node.frames * slots, 1) for k, v in inbox.timing.items()},
-                       **{k: v / max(node.frames, 1) for k, v in node.timing_ms.items()}},
+            # per vehicle per frame, then the ego's per frame (all its egos in turn together)
+            "timing": {**{k: v / max(inbox.timed_reports, 1) for k, v in inbox.timing.items()},
+                       **{k: v / max(args.frames, 1) for k, v in node.timing_ms.items()}},
             "wall_clock": {"seconds": seconds,
                            "frames_per_s": args.frames / max(time.time() - (first_frame_time or started), 1e-9)},
         }
@@ -208,12 +212,12 @@ def _stats(values: list[float]) -> dict[str, float | None]:
     return {"mean": float(v.mean()), "p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
 
 
-def _picture(out: Path, index: int, fused: dict[str, dict[str, np.ndarray]]) -> str:
+def _picture(out: Path, index: int, target: np.ndarray, fused: dict[str, dict[str, np.ndarray]]) -> str:
     """Ground truth and every strategy at unlimited bandwidth for one frame."""
-    setting = "bw=inf" if "bw=inf" in fused else next(k for k in fused if not k.startswith("_"))
+    setting = "bw=inf" if "bw=inf" in fused else next(iter(fused))
     panels = [(f"{name} ({setting})", probs) for name, probs in fused[setting].items()]
     name = f"pictures/frame_{index:04d}.png"
-    save_png(out / name, bev_panel(fused["_target"]["target"], panels, None))
+    save_png(out / name, bev_panel(target.astype(np.float32), panels, None))
     return name
 
 

@@ -106,13 +106,15 @@ class EgoNode:
         self.in_flight: dict[str, dict[tuple[int, int], list[_InFlight]]] = {s.id: {} for s in self.settings}
         self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
         self.links = {s.id: _LinkStats() for s in self.settings}
-        self.frames = 0
         self.timing_ms: Counter = Counter()
 
     @torch.inference_mode()
     def step(self, frame: WorldFrame, ego_cav: int, own_candidates: np.ndarray, own_fused: np.ndarray,
-             received: dict[int, dict[str, Message]]) -> dict[str, dict[str, np.ndarray]]:
-        """Fuse and score one frame as seen by `ego_cav`; returns fused probabilities per setting and strategy.
+             received: dict[int, dict[str, Message]]) -> tuple[np.ndarray, dict[str, dict[str, np.ndarray]]]:
+        """Fuse and score one frame as seen by `ego_cav`.
+
+        Returns the ego's ground truth (3, H, W) bool and the fused probabilities per setting id
+        and strategy name.
 
         received: peer vehicle id -> level name -> its message captured at this frame. Calling
         this for several egos of one frame (every CAV as ego in turn) scores them all into the
@@ -161,11 +163,9 @@ class EgoNode:
             for name, fused in out[setting.id].items():
                 self.scores[(setting.id, name)].add(fused, target)
             fuse_s += time.perf_counter() - t1
-        self.frames += 1
         self.timing_ms["fuse_ms"] += 1e3 * fuse_s
         self.timing_ms["score_ms"] += 1e3 * (time.perf_counter() - t0 - fuse_s)
-        out["_target"] = {"target": target.astype(np.float32)}
-        return out
+        return target, out
 
     def _transmit(self, setting: LinkSetting, frame: WorldFrame, ego_cav: int, ego, received) -> None:
         channel, stats = self.channels[setting.id], self.links[setting.id]
