@@ -15,12 +15,14 @@ import torch
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
-from coperc.eval.metrics import IoUAccumulator, generalised_energy_distance
+from coperc.eval.metrics import (IoUAccumulator, calibration_histogram, ece_from_histogram,
+                                 generalised_energy_distance)
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
 from coperc.progress import progress
 
 CLASS_NAMES = ("vehicle", "drivable", "lane")
+CALIBRATION_BINS = 10
 # what a model reads from a batch: a single agent's cameras, plus the group keys of a cooperative batch
 INPUT_KEYS = ("images", "intrinsics", "cam_to_ego")
 GROUP_KEYS = ("present", "agent_to_ego")
@@ -30,13 +32,12 @@ GROUP_KEYS = ("present", "agent_to_ego")
 class Scores:
     """Accumulates one model's figures over a split."""
 
-    bins: int = 10
     iou: IoUAccumulator = field(default_factory=lambda: IoUAccumulator(NUM_CLASSES))
     # vehicles against the vehicles this CAV's cameras see: what one car alone can get right
     visible: IoUAccumulator = field(default_factory=lambda: IoUAccumulator(1))
     ged: list[float] = field(default_factory=list)
     # per confidence bin: cell count, summed confidence, summed positives (ECE over the whole split)
-    calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, 10)))
+    calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, CALIBRATION_BINS)))
 
     def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
             visibility: np.ndarray | None = None) -> None:
@@ -45,18 +46,13 @@ class Scores:
         self.iou.add(fused, target)
         if visibility is not None:
             self.visible.add(fused[:1], target[:1] * visibility[None])
-        p, y = fused.ravel().astype(np.float64), (target.ravel() > 0.5)
-        which = np.clip((p * self.bins).astype(int), 0, self.bins - 1)
-        self.calibration += np.stack([np.bincount(which, minlength=self.bins),
-                                      np.bincount(which, weights=p, minlength=self.bins),
-                                      np.bincount(which, weights=y, minlength=self.bins)])
+        self.calibration += calibration_histogram(fused, target, CALIBRATION_BINS)
         if diversity and len(candidates) > 1:
             self.ged.append(generalised_energy_distance(candidates >= 0.5, target[None]))
 
     def ece(self) -> float:
         """Expected calibration error of every cell and class of the split, 10 equal-width bins."""
-        count, conf, pos = self.calibration
-        return float(np.abs(conf - pos).sum() / max(count.sum(), 1.0))
+        return ece_from_histogram(self.calibration)
 
     def summary(self) -> dict[str, object]:
         """IoU per class both ways and their means, ECE, and GED^2 when candidates differ."""

@@ -74,21 +74,29 @@ class IoUAccumulator:
         return iou_from_counts(self.counts)
 
 
-def expected_calibration_error(prob: np.ndarray, target: np.ndarray, bins: int = 10) -> float:
-    """ECE of per-cell binary probabilities: the bin-weighted |confidence - accuracy| gap.
+def calibration_histogram(prob: np.ndarray, target: np.ndarray, bins: int = 10) -> np.ndarray:
+    """(3, bins): per equal-width confidence bin, the cell count, summed confidence, summed positives.
 
     Each cell and class is one binary prediction with confidence p of being positive.
+    Histograms of several frames add up to the histogram of all of them.
     """
     p = np.asarray(prob, dtype=np.float64).ravel()
     y = (np.asarray(target) > 0.5).ravel()
-    edges = np.linspace(0.0, 1.0, bins + 1)
-    which = np.clip(np.digitize(p, edges[1:-1]), 0, bins - 1)
-    total = 0.0
-    for b in range(bins):
-        sel = which == b
-        if sel.any():
-            total += sel.sum() * abs(p[sel].mean() - y[sel].mean())
-    return float(total / max(p.size, 1))
+    which = np.clip(np.digitize(p, np.linspace(0.0, 1.0, bins + 1)[1:-1]), 0, bins - 1)
+    return np.stack([np.bincount(which, minlength=bins), np.bincount(which, weights=p, minlength=bins),
+                     np.bincount(which, weights=y, minlength=bins)])
+
+
+def ece_from_histogram(histogram: np.ndarray) -> float:
+    """ECE from a `calibration_histogram`: sum over bins of |summed confidence - summed positives| / cells,
+    which is the bin-weighted |mean confidence - accuracy| gap."""
+    count, conf, pos = histogram
+    return float(np.abs(conf - pos).sum() / max(count.sum(), 1.0))
+
+
+def expected_calibration_error(prob: np.ndarray, target: np.ndarray, bins: int = 10) -> float:
+    """ECE of per-cell binary probabilities: the bin-weighted |confidence - accuracy| gap."""
+    return ece_from_histogram(calibration_histogram(prob, target, bins))
 
 
 def _pairwise_distance(a: np.ndarray, b: np.ndarray) -> np.ndarray:
