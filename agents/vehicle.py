@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
                 for kind, level, data in out.messages:
                     bus.put(protocol.payload_key(args.run, out.cav_id, kind, level), data)
                 out.timing_ms["bus_ms"] = 1e3 * (time.perf_counter() - t0)
-                report.update(cav=out.cav_id, messages=len(out.messages), choices=out.choices, timing_ms=out.timing_ms)
+                report.update(cav=out.cav_id, messages=len(out.messages), timing_ms=out.timing_ms)
             bus.put(report_key, protocol.dump(report))
             done = frame.index
         # Stay until the ego has finished: leaving now would look like a lost vehicle to it.

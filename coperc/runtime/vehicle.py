@@ -19,7 +19,6 @@ from coperc.comm.budget import bytes_per_frame, choose_representation
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import PayloadKind, encode_message
 from coperc.config import Scenario
-from coperc.geometry import yaw_of
 from coperc.models.checkpoint import Checkpoint
 from coperc.sim.camera import CameraRig
 from coperc.sim.render import Renderer
@@ -45,12 +44,11 @@ def level_name(index: int) -> str:
 
 @dataclass
 class Outgoing:
-    """The messages of one vehicle at one frame and what was chosen for each level."""
+    """The messages of one vehicle at one frame, and how long it took to make them."""
 
     frame: int
     cav_id: int
     messages: list[tuple[PayloadKind, str, bytes]] = field(default_factory=list)  # (kind, level, wire bytes)
-    choices: dict[str, dict[str, object]] = field(default_factory=dict)
     timing_ms: dict[str, float] = field(default_factory=dict)
 
 
@@ -98,9 +96,8 @@ class VehicleNode:
             return None
         candidates, fused, timing = self.perceive(frame, cav)
         me = frame.vehicle(cav)
-        pose = me.pose()
         header = dict(run=self.run_id, sender=cav, frame=frame.index, capture_time=frame.time,
-                      pose=(float(pose[0, 3]), float(pose[1, 3]), float(yaw_of(pose))))
+                      pose=(me.x, me.y, me.yaw))
         out = Outgoing(frame.index, cav, timing_ms=timing)
         t0 = time.perf_counter()
         if self.send_own:
@@ -112,8 +109,6 @@ class VehicleNode:
             array = candidates if self.kind == PayloadKind.CANDIDATES else fused
             for index, budget in enumerate(self.budgets):
                 decision = choose_representation(array, self.kind, budget)
-                out.choices[level_name(index)] = {"codec": str(decision.codec) if decision.sent else None,
-                                                  "wire_bytes": decision.wire_bytes, "reason": decision.reason}
                 if decision.sent:
                     message = encode_message(kind=self.kind, codec=decision.codec, shape=decision.shape,
                                              body=decision.body, **header)
