@@ -14,6 +14,13 @@ timestamp takes a turn as ego in training, the first one is the ego in validatio
 `max_agents` within `comm_range_m`), scored on the ego's targets. `init_from` starts from the
 weights of a trained (single-agent) TVB checkpoint. The channel model (latency, loss, pose
 noise) is not applied during training: peers are seen at capture time with exact poses.
+
+`freeze` keeps TVB parts at their `init_from` weights: they get no gradient, stay in eval mode
+(BatchNorm statistics included) and are not written to the checkpoints, which point at the
+`init_from` file instead (checkpoint.py, extra["base"]). A cooperative run with the encoder
+frozen runs it once over every CAV sample before training and trains on the cached BEV
+features: one step then costs about what the decoder costs, and every cooperative model shares
+the encoder of the single-agent TVB, as the vehicles of a run do.
 """
 
 from __future__ import annotations
@@ -71,6 +78,8 @@ class TrainConfig:
     max_agents: int = 5            # agents per cooperative group, ego included
     comm_range_m: float = 70.0     # peers farther from the ego than this are not in its group
     init_from: str = ""            # checkpoint whose TVB weights the model starts from ("" = scratch)
+    freeze: list[str] = field(default_factory=list)  # TVB parts kept at init_from's weights
+                                   # (encoder, prior, posterior, flow, decoder, head, fusion)
 
     @property
     def model_kind(self) -> str:
@@ -130,6 +139,13 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
         raise TrainConfigError(f"{path}: kind: coop_tvb needs `fusion` (one of {', '.join(KNOWN_FEATURE_FUSIONS)})")
     if config.fusion and config.kind == "cvt":
         raise TrainConfigError(f"{where('fusion')}: cooperative training is for TVB; kind is 'cvt'")
+    bad_parts = sorted(set(config.freeze) - set(checkpoint.TVB_PARTS))
+    if bad_parts:
+        raise TrainConfigError(f"{path}: freeze: unknown part(s) {bad_parts}; TVB parts: "
+                               f"{', '.join(checkpoint.TVB_PARTS)}")
+    if config.freeze and (config.kind == "cvt" or not config.init_from):
+        raise TrainConfigError(f"{path}: freeze: frozen parts keep init_from's weights, so a TVB run "
+                               f"with init_from is needed")
     if config.max_agents < 1 or config.comm_range_m < 0:
         raise TrainConfigError(f"{path}: max_agents must be >= 1 and comm_range_m >= 0")
     if config.preset not in PRESETS:
@@ -215,7 +231,12 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     check_grid(model_config, val_split, f"{data}/validate")
 
     model = checkpoint.build_model(kind, model_config, config.fusion_spec()).to(device)
-    optimiser = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    frozen = [checkpoint.tvb_part(model, part) for part in config.freeze]
+    for part in frozen:
+        part.requires_grad_(False)
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    optimiser = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
+    frozen_save = {"frozen_from": config.init_from or None, "frozen": list(config.freeze)}
     log_path, last_path, best_path = out / "log.jsonl", out / "last.pt", out / "best.pt"
     step, best = 0, {"mean_iou_cvt": -1.0}
     if resume:
@@ -233,6 +254,9 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
             init_weights(model, config.init_from, device)
         if log_path.exists():
             log_path.unlink()
+    if coop and "encoder" in config.freeze:
+        for split in (train_split, val_split):
+            split.cache_features(model.base.encoder, device=device)
 
     generator = torch.Generator().manual_seed(config.seed + step)
     order = torch.randperm(len(train_split), generator=generator)
@@ -243,6 +267,8 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     for step in progress(remaining, len(remaining), f"train {kind}", unit="steps",
                          status=lambda: f"loss {last_loss:.3f}"):
         model.train()
+        for part in frozen:
+            part.eval()
         if cursor + config.batch_size > len(order):
             order, cursor = torch.randperm(len(train_split), generator=generator), 0
         batch = train_split.batch(order[cursor:cursor + config.batch_size], device)
@@ -256,7 +282,7 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         losses = out_["losses"]
         optimiser.zero_grad(set_to_none=True)
         losses["total"].backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        torch.nn.utils.clip_grad_norm_(trainable, config.grad_clip)
         optimiser.step()
         last_loss = losses["total"].item()
         done = step + 1
@@ -271,10 +297,11 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
             if (figures["mean_iou_cvt"] or 0.0) > best["mean_iou_cvt"]:
                 best = {"step": done, **figures}
                 checkpoint.save(best_path, model, model_config,
-                                {"step": done, "validate": figures, "train_config": dataclasses.asdict(config)})
+                                {"step": done, "validate": figures, "train_config": dataclasses.asdict(config)},
+                                **frozen_save)
             checkpoint.save(last_path, model, model_config,
                             {"step": done, "best": best, "optimizer": optimiser.state_dict(),
-                             "train_config": dataclasses.asdict(config)})
+                             "train_config": dataclasses.asdict(config)}, **frozen_save)
             plot_curves(log_path, out / "curves.png")
     (out / "best.json").write_text(json.dumps(best, indent=2) + "\n")
     return best

@@ -209,3 +209,118 @@ def test_train_with_fusion_writes_a_coop_checkpoint(tiny_data, tiny_model, tmp_p
     assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
                  "--fusion", "attfuse", "--init-from", str(tmp_path / "missing.pt")]) == 2
     assert "checkpoint not found" in capsys.readouterr().err
+
+
+# --- frozen parts: checkpoints over a base, cached features, delayed and lost peers ---------
+
+def test_untrained_attfuse_and_v2vnet_start_near_the_ego_alone():
+    # AttFuse's value and output projections start as the identity: an ego alone passes through
+    features = torch.randn(2, 1, TINY.embed_dim, 8, 8)
+    alone = torch.ones(2, 1, dtype=torch.bool)
+    eye = torch.eye(4).expand(2, 1, 4, 4)
+    from coperc.geometry import BevGrid
+    grid = BevGrid(8, 8, 8.0)
+    attfuse = _coop("attfuse").fusion_net
+    torch.testing.assert_close(attfuse(features, alone, eye, grid), features[:, 0])
+    v2vnet = _coop("v2vnet").fusion_net
+    z = torch.sigmoid(v2vnet.gru.gates.bias[:TINY.embed_dim])
+    assert float(z.detach().max()) < 0.15   # the update gate starts mostly shut
+
+
+def test_checkpoint_over_a_base_stores_only_what_changed(tmp_path):
+    tvb = _tvb()
+    base = tmp_path / "weights" / "tvb.pt"
+    save(base, tvb, tvb.config)
+    model = _coop("attfuse", tvb)
+    with torch.no_grad():
+        model.base.head.out.weight.add_(0.5)          # a trained (not frozen) part changes
+    path = tmp_path / "run" / "best.pt"
+    save(path, model, model.config, frozen_from=base, frozen=["encoder", "prior"])
+    stored = torch.load(path, weights_only=True)
+    assert not any(k.startswith(("base.encoder.", "base.prior.")) for k in stored["state_dict"])
+    assert any(k.startswith("base.head.") for k in stored["state_dict"])
+    assert stored["extra"]["base"]["parts"] == ["encoder", "prior"]
+    batch = _group_batch()
+    with torch.no_grad():
+        expected = _run(model, batch)["fused"]
+        assert torch.equal(_run(load(path).model, batch)["fused"], expected)
+        # copied beside its base (as into coperc/weights/), it still finds it
+        copy = base.parent / "coop-attfuse.pt"
+        copy.write_bytes(path.read_bytes())
+        assert torch.equal(_run(load(copy).model, batch)["fused"], expected)
+
+    with torch.no_grad():
+        tvb.encoder.query.add_(1.0)
+    save(base, tvb, tvb.config)                              # the base is retrained: refuse, do not mix
+    with pytest.raises(CheckpointError, match="has changed since"):
+        load(path)
+    base.unlink()
+    with pytest.raises(CheckpointError, match="come from .*tvb.pt.*not there"):
+        load(path)
+
+
+def test_cached_features_give_the_same_outputs_as_images(tiny_data):
+    groups = GroupsInMemory.load(tiny_data, "train", egos="all", comm_range_m=100.0)
+    cfg = dataclasses.replace(TINY, samples=2)
+    torch.manual_seed(0)
+    model = CooperativeTVB.from_config(cfg, "disconet").eval()
+    index = torch.arange(len(groups))
+    with torch.no_grad():
+        from_images = _run(model, groups.batch(index))["fused"]
+        groups.cache_features(model.base.encoder, batch_size=3)
+        batch = groups.batch(index)
+        assert "images" not in batch and batch["features"].shape[:2] == (len(groups), 2)
+        torch.testing.assert_close(_run(model, batch)["fused"], from_images)
+
+
+def test_delayed_and_lost_peers(tiny_data):
+    now = GroupsInMemory.load(tiny_data, "train", egos="all", comm_range_m=100.0)
+    late = GroupsInMemory.load(tiny_data, "train", egos="all", comm_range_m=100.0, peer_delay=1)
+    assert not now.age.any()
+    # train holds frames 0 and 1: at frame 1 each peer is seen as at frame 0; at frame 0 it has no older sample
+    has_peer = late.present[:, 1]
+    assert has_peer.sum() == 2 and (late.age[has_peer, 1] == 1).all() and (late.age[:, 0] == 0).all()
+    for g in torch.nonzero(has_peer).flatten():
+        peer_then = late.slots[g, 1]
+        assert late.names[g].endswith("000001") and not torch.equal(late.agent_to_ego[g, 1], now.agent_to_ego[g, 1])
+        assert peer_then in now.slots[:, 0]                   # the peer's frame-0 sample, pooled once
+
+    lost = now.drop_peers(1.0, torch.Generator().manual_seed(0))
+    assert lost.present[:, 0].all() and not lost.present[:, 1:].any() and (lost.slots[:, 1:] == -1).all()
+    kept = now.drop_peers(0.0, torch.Generator().manual_seed(0))
+    assert torch.equal(kept.present, now.present) and torch.equal(kept.slots, now.slots)
+
+
+def test_train_with_frozen_parts(tiny_data, tiny_model, tmp_path):
+    doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 3, "batch_size": 2, "val_every": 3,
+           "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0,
+           "freeze": ["encoder", "prior", "posterior"]}
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    start = tmp_path / "single.pt"
+    torch.manual_seed(0)
+    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **tiny_model}))
+    save(start, single, single.config)
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "attfuse", "--init-from", str(start)]) == 0
+    trained = load(out / "best.pt").model
+    for part in ("encoder", "prior", "posterior"):       # frozen: BatchNorm statistics included
+        for (name, a), b in zip(getattr(trained.base, part).state_dict().items(),
+                                getattr(single, part).state_dict().values()):
+            assert torch.equal(a, b), f"{part}.{name} changed"
+    changed = [not torch.equal(a, b) for a, b in zip(trained.base.decoder.state_dict().values(),
+                                                    single.decoder.state_dict().values())]
+    assert any(changed)
+    assert (out / "best.pt").stat().st_size < start.stat().st_size
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "attfuse", "--init-from", str(start), "--resume"]) == 0
+
+    doc["freeze"] = ["wheels"]
+    config.write_text(yaml.safe_dump(doc))
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(tmp_path / "x"),
+                 "--fusion", "attfuse", "--init-from", str(start)]) == 2
+    doc["freeze"] = ["encoder"]
+    config.write_text(yaml.safe_dump(doc))
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(tmp_path / "x"),
+                 "--fusion", "attfuse"]) == 2

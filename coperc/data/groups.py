@@ -8,6 +8,7 @@ a group is a row of indices into that pool. Targets are the ego's (bool).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -24,7 +25,8 @@ class GroupsInMemory:
 
     Pool of CAV samples: images uint8 (P, Ncam, 3, H, W), intrinsics (P, Ncam, 3, 3), cam_to_ego
     (P, Ncam, 4, 4). Groups: slots (G, A) int64 pool index (-1: no agent), present (G, A) bool
-    (agent 0 the ego; present agents come first), agent_to_ego (G, A, 4, 4) float32; the ego's
+    (agent 0 the ego; present agents come first), agent_to_ego (G, A, 4, 4) float32, age (G, A)
+    int64 how many simulated frames each agent's sample is older than the ego's; the ego's
     targets bev bool (G, 3, Hb, Wb), visibility and visibility_corp bool (G, Hb, Wb).
     `names` are "scenario/ego_cav/timestamp"; `skipped` lists bad files left out (path -> reason).
     """
@@ -35,19 +37,24 @@ class GroupsInMemory:
     slots: torch.Tensor
     present: torch.Tensor
     agent_to_ego: torch.Tensor
+    age: torch.Tensor
     bev: torch.Tensor
     visibility: torch.Tensor
     visibility_corp: torch.Tensor
     names: list[str]
     skipped: dict[str, str]
+    features: torch.Tensor | None = None  # (P, C, h, w): the pool's BEV features, see cache_features
 
     @classmethod
     def load(cls, root: str | Path, split: str, *, limit: int | None = None, max_agents: int = 5,
-             comm_range_m: float = 70.0, egos: Literal["first", "all"] = "first") -> GroupsInMemory:
+             comm_range_m: float = 70.0, egos: Literal["first", "all"] = "first",
+             peer_delay: int = 0) -> GroupsInMemory:
         """Read the groups of `split` of the OPV2V-layout folder `root` (the first `limit` of them).
 
         egos: "first" (the first CAV at each timestamp, as OpenCOOD evaluates) or "all" (every CAV
-        takes a turn). A group whose ego is bad is left out; a bad peer is left out of its group.
+        takes a turn). peer_delay: peers as they were that many simulated frames earlier
+        (`Opv2vDataset.group`). A group whose ego is bad is left out; a bad peer is left out of
+        its group.
         """
         data = Opv2vDataset(root, split, on_error="skip", max_agents=max_agents, comm_range_m=comm_range_m)
         ego_keys = Opv2vGroupDataset(data, egos=egos).egos
@@ -55,13 +62,13 @@ class GroupsInMemory:
         pool: dict[str, int] = {}
         pooled: dict[str, list[torch.Tensor]] = {"images": [], "intrinsics": [], "cam_to_ego": []}
         rows: dict[str, list[torch.Tensor]] = {k: [] for k in
-                                               ("slots", "present", "agent_to_ego", "bev", "visibility",
-                                                "visibility_corp")}
+                                               ("slots", "present", "agent_to_ego", "age", "bev",
+                                                "visibility", "visibility_corp")}
         names = []
         for i in progress(range(len(ego_keys)), len(ego_keys), f"loading {split} groups", unit="groups"):
             key = ego_keys[i]
             try:
-                group = data.group(key)
+                group = data.group(key, peer_delay)
             except DatasetError as exc:
                 data._record(exc)
                 continue
@@ -69,7 +76,7 @@ class GroupsInMemory:
             for a in range(max_agents):
                 if not group["present"][a]:
                     continue
-                name = f"{key.scenario}/{int(group['cav_id'][a])}/{key.timestamp}"
+                name = f"{key.scenario}/{int(group['cav_id'][a])}/{int(group['timestamps'][a])}"
                 if name not in pool:
                     pool[name] = len(pool)
                     pooled["images"].append((group["images"][a] * 255.0).round().to(torch.uint8))
@@ -79,6 +86,7 @@ class GroupsInMemory:
             rows["slots"].append(slots)
             rows["present"].append(group["present"])
             rows["agent_to_ego"].append(group["agent_to_ego"])
+            rows["age"].append(torch.where(group["present"], int(key.timestamp) - group["timestamps"], 0))
             rows["bev"].append(group["bev"][0] > 0.5)
             rows["visibility"].append(group["visibility"][0] > 0.5)
             rows["visibility_corp"].append(group["visibility_corp"][0] > 0.5)
@@ -91,10 +99,39 @@ class GroupsInMemory:
     def __len__(self) -> int:
         return len(self.names)
 
+    def drop_peers(self, probability: float, generator: torch.Generator) -> GroupsInMemory:
+        """A copy where each peer of each group is lost with `probability` (independent draws;
+        the ego is never lost); present agents stay first. The pool is shared, not copied."""
+        lost = torch.rand(self.present.shape, generator=generator) < probability
+        lost[:, 0] = False
+        present = self.present & ~lost
+        order = torch.argsort((~present).to(torch.int8), dim=1, stable=True)   # present first
+
+        def take(t: torch.Tensor) -> torch.Tensor:
+            return torch.gather(t, 1, order.reshape(order.shape + (1,) * (t.dim() - 2)).expand_as(t))
+
+        return dataclasses.replace(self, present=take(present), slots=take(torch.where(present, self.slots, -1)),
+                                   agent_to_ego=take(self.agent_to_ego), age=take(self.age))
+
     @property
     def max_agents(self) -> int:
         """A, the padded number of agents per group."""
         return self.slots.shape[1]
+
+    @torch.inference_mode()
+    def cache_features(self, encoder: torch.nn.Module, batch_size: int = 16, device: str = "cpu") -> None:
+        """Run a (frozen) encoder once over every pooled CAV sample and keep its BEV features;
+        from then on `batch` hands out "features" instead of images (much cheaper to train on)."""
+        was_training = encoder.training
+        encoder.eval()
+        chunks = []
+        starts = range(0, len(self.images), batch_size)
+        for start in progress(starts, len(starts), "caching encoder features", unit="batches"):
+            part = slice(start, start + batch_size)
+            chunks.append(encoder(self.images[part].to(device).float().div_(255.0),
+                                  self.intrinsics[part].to(device), self.cam_to_ego[part].to(device)).cpu())
+        encoder.train(was_training)
+        self.features = torch.cat(chunks).clone()  # out of inference mode: usable in autograd graphs
 
     def batch(self, index: torch.Tensor, device: torch.device | str = "cpu",
               trim: bool = True) -> dict[str, torch.Tensor]:
@@ -103,7 +140,8 @@ class GroupsInMemory:
         images (B, A, Ncam, 3, H, W) float in [0, 1], intrinsics, cam_to_ego, present (B, A),
         agent_to_ego (B, A, 4, 4), and the ego's bev (B, 3, Hb, Wb), visibility, visibility_corp
         (B, Hb, Wb) float. Absent slots hold zeros (identity intrinsics and transforms); with
-        `trim`, A is cut to the largest group in the batch (present agents come first).
+        `trim`, A is cut to the largest group in the batch (present agents come first). After
+        `cache_features`, "features" (B, A, C, h, w) replaces images, intrinsics and cam_to_ego.
         """
         index = torch.as_tensor(index, dtype=torch.int64)
         present = self.present[index]
@@ -120,10 +158,14 @@ class GroupsInMemory:
             return torch.where(keep.reshape(shape), values, fill.to(device=device, dtype=values.dtype))
 
         eye3, eye4 = torch.eye(3), torch.eye(4)
+        if self.features is not None:
+            inputs = {"features": gather(self.features, torch.zeros(()))}
+        else:
+            inputs = {"images": gather(self.images, torch.zeros(())).float().div_(255.0),
+                      "intrinsics": gather(self.intrinsics, eye3),
+                      "cam_to_ego": gather(self.cam_to_ego, eye4)}
         return {
-            "images": gather(self.images, torch.zeros(())).float().div_(255.0),
-            "intrinsics": gather(self.intrinsics, eye3),
-            "cam_to_ego": gather(self.cam_to_ego, eye4),
+            **inputs,
             "present": keep,
             "agent_to_ego": self.agent_to_ego[index][:, :slots.shape[1]].to(device),
             "bev": self.bev[index].to(device).float(),

@@ -434,8 +434,12 @@ class Opv2vDataset(Dataset):
         if not self.keys:
             raise _error(split_dir, "no samples (<scenario>/<cav_id>/<timestamp>.yaml) found")
         self.frames: dict[tuple[str, str], list[SampleKey]] = {}
+        self.tracks: dict[tuple[str, int], list[SampleKey]] = {}  # each CAV's samples, in time order
         for key in self.keys:
             self.frames.setdefault((key.scenario, key.timestamp), []).append(key)
+            self.tracks.setdefault((key.scenario, key.cav_id), []).append(key)
+        for track in self.tracks.values():
+            track.sort(key=lambda k: int(k.timestamp))
         self.skipped: dict[str, str] = {}
         self._bad: set[int] = set()
 
@@ -486,21 +490,35 @@ class Opv2vDataset(Dataset):
             "timestamp": int(key.timestamp),
         }
 
-    def group(self, ego: SampleKey) -> dict[str, Any]:
+    def peer_sample(self, peer: SampleKey, delay: int) -> SampleKey | None:
+        """`peer`'s newest sample at least `delay` timestamps (simulated frames) older than `peer`
+        itself: what its message shows when the link takes that long (None: none so old)."""
+        if delay <= 0:
+            return peer
+        newest = int(peer.timestamp) - delay
+        older = [k for k in self.tracks[(peer.scenario, peer.cav_id)] if int(k.timestamp) <= newest]
+        return older[-1] if older else None
+
+    def group(self, ego: SampleKey, peer_delay: int = 0) -> dict[str, Any]:
         """The ego and the other CAVs of its scenario at its timestamp, padded to `max_agents`.
 
+        peer_delay: the peers are seen as they were `peer_delay` simulated frames earlier (their
+        newest sample at least that old, see `peer_sample`), placed with their pose then: what a
+        link with that latency delivers. A CAV with no sample that old is left out.
         Peers within `comm_range_m` (2-D distance between vehicle positions) are taken nearest
         first. Per-agent keys gain a leading A axis (cam_to_ego stays each camera in its own
         agent's vehicle frame); `present` (A,) bool marks real agents, `agent_to_ego` (A, 4, 4)
         float32 maps each agent's vehicle frame into the ego's, `cav_id` (A,) int64 is -1 for
-        padding. Padding is zeros, with identity for transforms and intrinsics. A bad ego file
+        padding, `timestamps` (A,) int64 the time of each agent's sample (-1 for padding). Padding
+        is zeros, with identity for transforms and intrinsics. A bad ego file
         raises DatasetError; a bad peer raises too with on_error="fail", else it is left out.
         """
         agents = [self.load(ego)]
         ego_pose = agents[0]["pose"].numpy()
         candidates = []
-        for key in self.frames[(ego.scenario, ego.timestamp)]:
-            if key == ego:
+        for now in self.frames[(ego.scenario, ego.timestamp)]:
+            key = self.peer_sample(now, peer_delay) if now != ego else None
+            if key is None:
                 continue
             try:
                 ann = read_annotation(key.yaml_path)
@@ -564,6 +582,7 @@ def _stack_agents(agents: list[dict[str, Any]], max_agents: int, ego_pose: np.nd
     out["agent_to_ego"] = torch.eye(4).expand(max_agents, 4, 4).clone()
     out["present"] = torch.zeros(max_agents, dtype=torch.bool)
     out["cav_id"] = torch.full((max_agents,), -1, dtype=torch.int64)
+    out["timestamps"] = torch.full((max_agents,), -1, dtype=torch.int64)
     world_to_ego = invert(ego_pose)
     for a, sample in enumerate(agents):
         for name in ("images", "bev", "visibility", "visibility_corp", "intrinsics", "cam_to_ego", "pose"):
@@ -571,6 +590,7 @@ def _stack_agents(agents: list[dict[str, Any]], max_agents: int, ego_pose: np.nd
         out["agent_to_ego"][a] = torch.from_numpy(world_to_ego @ sample["pose"].numpy()).float()
         out["present"][a] = True
         out["cav_id"][a] = sample["cav_id"]
+        out["timestamps"][a] = sample["timestamp"]
     out["scenario"] = first["scenario"]
     out["timestamp"] = first["timestamp"]
     return out

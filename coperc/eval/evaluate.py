@@ -25,7 +25,7 @@ CLASS_NAMES = ("vehicle", "drivable", "lane")
 CALIBRATION_BINS = 10
 # what a model reads from a batch: a single agent's cameras, plus the group keys of a cooperative batch
 INPUT_KEYS = ("images", "intrinsics", "cam_to_ego")
-GROUP_KEYS = ("present", "agent_to_ego")
+GROUP_KEYS = ("present", "agent_to_ego", "features")
 
 
 @dataclass

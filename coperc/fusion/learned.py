@@ -89,7 +89,9 @@ class AttFuse(FeatureFusion):
     kept, so only the ego's query is computed; keys and values come from the agents valid at
     the cell. Learned 1x1 projections (query, key, value, output) replace OPV2V's
     projection-free dot product, giving `heads` independent attention patterns. An ego alone
-    attends only to itself (weight 1): the output is `out(value(x_ego))`, the value path.
+    attends only to itself (weight 1): the output is `out(value(x_ego))`, the value path, which
+    starts as the identity, so an untrained AttFuse hands a single-agent decoder its own
+    features and the fusion is learned from there.
     """
 
     name = "attfuse"
@@ -103,6 +105,9 @@ class AttFuse(FeatureFusion):
         self.key = nn.Conv2d(channels, channels, 1)
         self.value = nn.Conv2d(channels, channels, 1)
         self.out = nn.Conv2d(channels, channels, 1)
+        for conv in (self.value, self.out):
+            nn.init.dirac_(conv.weight)
+            nn.init.zeros_(conv.bias)
 
     def combine(self, warped: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         b, a, c, h, w = warped.shape
@@ -142,7 +147,9 @@ class V2VNet(FeatureFusion):
     zero where their agent is masked, so a blind area never becomes a message. Everything is
     already in the ego frame, so messages combine cell-wise (no per-round re-warping; the
     paper's pose-noise handling is not modelled). An ego alone receives only zero messages:
-    the output is `rounds` GRU updates of its features with a zero input.
+    the output is `rounds` GRU updates of its features with a zero input. The update gate starts
+    mostly shut (bias -2, z about 0.12), so an untrained V2VNet stays close to the ego's own
+    features and training opens it where messages help.
     """
 
     name = "v2vnet"
@@ -156,6 +163,8 @@ class V2VNet(FeatureFusion):
         self.message_sender = nn.Conv2d(channels, channels, kernel, padding=kernel // 2)
         self.message_receiver = nn.Conv2d(channels, channels, kernel, padding=kernel // 2, bias=False)
         self.gru = ConvGRUCell(channels, kernel)
+        with torch.no_grad():
+            self.gru.gates.bias[:channels].fill_(-2.0)   # the update gate z: first half of the gates
 
     def combine(self, warped: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         b, a, c, h, w = warped.shape

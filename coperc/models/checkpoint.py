@@ -7,10 +7,21 @@ whose message names the file and, for a config that does not fit the weights, th
 A "coop_tvb" model (CooperativeTVB) is more than its ModelConfig: `save` adds its feature fusion
 to the extras as `extra["fusion"] = {"name": ..., "kwargs": {...}}` and `load` rebuilds it from
 there (a coop_tvb file without a known fusion name is a CheckpointError).
+
+A checkpoint trained with some TVB parts frozen (`TrainConfig.freeze`) stores only the weights
+training changed. `extra["base"] = {"path", "sha256", "parts"}` names the checkpoint the frozen
+parts come from: `load` reads them from that file (looked up by the stored path relative to
+this checkpoint's folder, then by its file name beside this checkpoint, so a trained file can be
+copied next to its base) after checking its sha256, so a retrained or edited base is an error,
+not a silently different model. This keeps each shipped cooperative model to its own few
+hundred kB over the one shared `tvb.pt` whose encoder every vehicle runs.
 """
 
 from __future__ import annotations
 
+import hashlib
+import os
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -27,6 +38,8 @@ FORMAT = 1
 Model = TVB | CVT | CooperativeTVB
 MODELS: dict[str, type[TVB] | type[CVT] | type[CooperativeTVB]] = {
     "tvb": TVB, "cvt": CVT, "coop_tvb": CooperativeTVB}
+WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"   # the shipped checkpoints (docs/model-card.md)
+TVB_PARTS = ("encoder", "prior", "posterior", "flow", "decoder", "head", "fusion")
 
 
 class CheckpointError(RuntimeError):
@@ -58,12 +71,47 @@ def build_model(kind: str, config: ModelConfig, fusion: str | dict[str, Any] | N
     return MODELS[kind].from_config(config)
 
 
-def save(path: str | Path, model: Model, config: ModelConfig, extra: dict[str, Any] | None = None) -> None:
+def file_sha256(path: str | Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def tvb_part(model: nn.Module, part: str) -> nn.Module:
+    """The TVB part `part` (encoder, prior, posterior, flow, decoder, head, fusion) of a TVB or CooperativeTVB."""
+    tvb = model.base if isinstance(model, CooperativeTVB) else model
+    if not isinstance(tvb, TVB) or part not in TVB_PARTS:
+        raise ValueError(f"{part!r} is not a part of a TVB; parts: {', '.join(TVB_PARTS)}")
+    return getattr(tvb, part)
+
+
+def _part_prefix(model: nn.Module, part: str) -> str:
+    return f"base.{part}." if isinstance(model, CooperativeTVB) else f"{part}."
+
+
+def save(path: str | Path, model: Model, config: ModelConfig, extra: dict[str, Any] | None = None, *,
+         frozen_from: str | Path | None = None, frozen: Sequence[str] = ()) -> None:
     """Write model weights with their config. `extra` (step, metrics...) must hold plain types and tensors;
-    for a coop_tvb model, extra["fusion"] is set to the model's fusion spec."""
+    for a coop_tvb model, extra["fusion"] is set to the model's fusion spec.
+
+    frozen, frozen_from: TVB parts left as they are in the checkpoint `frozen_from`; their weights
+    are not written, extra["base"] points at that file instead (see the module docstring).
+    """
     if config != model.config:
         raise CheckpointError(f"{path}: the config passed to save() is not the model's own config")
     extra = dict(extra or {})
+    state = model.state_dict()
+    if frozen:
+        if frozen_from is None:
+            raise CheckpointError(f"{path}: frozen parts {list(frozen)} need the checkpoint they come from")
+        prefixes = tuple(_part_prefix(model, part) for part in frozen)
+        state = {k: v for k, v in state.items() if not k.startswith(prefixes)}
+        base = Path(frozen_from)
+        extra["base"] = {"path": os.path.relpath(base.resolve(), Path(path).resolve().parent),
+                         "sha256": file_sha256(base), "parts": list(frozen)}
     if isinstance(model, CooperativeTVB):
         if "fusion" in extra and extra["fusion"] != model.fusion_spec():
             raise CheckpointError(f"{path}: extra['fusion'] is reserved for the model's own fusion "
@@ -71,11 +119,11 @@ def save(path: str | Path, model: Model, config: ModelConfig, extra: dict[str, A
         extra["fusion"] = model.fusion_spec()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     torch.save({"format": FORMAT, "kind": model.kind, "config": config.to_dict(),
-                "state_dict": model.state_dict(), "extra": extra}, path)
+                "state_dict": state, "extra": extra}, path)
 
 
-def _check_fit(path: Path, model: nn.Module, state: dict[str, torch.Tensor]) -> None:
-    expected = model.state_dict()
+def _check_fit(path: Path, model: nn.Module, state: dict[str, torch.Tensor], skip: tuple[str, ...] = ()) -> None:
+    expected = {k: v for k, v in model.state_dict().items() if not k.startswith(skip)} if skip else model.state_dict()
     problems = []
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -116,6 +164,35 @@ def load(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoi
     except (TypeError, ValueError) as err:
         where = " (extra['fusion'])" if data["kind"] == CooperativeTVB.kind else ""
         raise CheckpointError(f"{path}: cannot rebuild its {data['kind']!r} model{where}: {err}") from err
-    _check_fit(path, model, data["state_dict"])
-    model.load_state_dict(data["state_dict"])
+    if "base" in extra:
+        _load_frozen_parts(path, model, extra["base"], map_location)
+        prefixes = tuple(_part_prefix(model, part) for part in extra["base"]["parts"])
+        _check_fit(path, model, data["state_dict"], prefixes)
+        model.load_state_dict(data["state_dict"], strict=False)
+    else:
+        _check_fit(path, model, data["state_dict"])
+        model.load_state_dict(data["state_dict"])
     return Checkpoint(model.eval(), config, data["kind"], extra)
+
+
+def _load_frozen_parts(path: Path, model: nn.Module, base: Any, map_location: str | torch.device) -> None:
+    """Fill the frozen parts of `model` from the base checkpoint `extra["base"]` names."""
+    if (not isinstance(base, dict) or not isinstance(base.get("path"), str) or not isinstance(base.get("sha256"), str)
+            or not isinstance(base.get("parts"), list) or not all(p in TVB_PARTS for p in base["parts"])):
+        raise CheckpointError(f"{path}: extra['base'] must be {{path, sha256, parts (TVB parts)}}, got {base!r}")
+    candidates = [path.parent / base["path"], path.parent / Path(base["path"]).name]
+    found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        raise CheckpointError(f"{path}: its frozen parts {base['parts']} come from {base['path']} "
+                              f"(relative to {path.parent}), which is not there, nor beside it")
+    if file_sha256(found) != base["sha256"]:
+        raise CheckpointError(f"{path}: its frozen parts come from {found}, but that file has changed since "
+                              f"(sha256 {file_sha256(found)[:12]}..., expected {base['sha256'][:12]}...); "
+                              f"restore it or retrain")
+    source = load(found, map_location).model
+    for part in base["parts"]:
+        try:
+            tvb_part(model, part).load_state_dict(tvb_part(source, part).state_dict())
+        except (RuntimeError, ValueError) as err:
+            raise CheckpointError(f"{path}: the {part} of its base {found} does not fit its config "
+                                  f"({' '.join(str(err).split())[:300]})") from None

@@ -77,7 +77,14 @@ class CooperativeTVB(nn.Module):
         return model.to(device)
 
     def encode(self, batch: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Each present agent's BEV features in its own frame, (B, A, C, h, w); absent slots are 0 and not computed."""
+        """Each present agent's BEV features in its own frame, (B, A, C, h, w); absent slots are 0 and not computed.
+
+        A batch may carry them already as "features" (what this encoder gave for each agent: a
+        frozen encoder's output cached by `GroupsInMemory.cache_features`, or received over the
+        bus at run time); then no image is needed.
+        """
+        if "features" in batch:
+            return batch["features"]
         images = batch["images"]
         b, a = images.shape[:2]
         present = batch["present"].to(device=images.device, dtype=torch.bool)
@@ -98,13 +105,14 @@ class CooperativeTVB(nn.Module):
         """TVB's outputs for the ego, from the fused features of every present agent.
 
         batch: "images" (B, A, Ncam, 3, H, W) in [0, 1], "intrinsics" (B, A, Ncam, 3, 3),
-        "cam_to_ego" (B, A, Ncam, 4, 4) (each camera in its own agent's vehicle frame), "present"
+        "cam_to_ego" (B, A, Ncam, 4, 4) (each camera in its own agent's vehicle frame), or instead
+        of those three "features" (B, A, C, h, w) (see `encode`); "present"
         (B, A) bool with agent 0 the ego, "agent_to_ego" (B, A, 4, 4); optionally the ego's
         targets "bev" (B, 3, Hb, Wb) and "visibility" (B, Hb, Wb). A single-agent batch
         (images (B, Ncam, 3, H, W), no "present") is taken as the ego alone.
         samples, step, generator and the outputs are TVB.forward's.
         """
-        if batch["images"].dim() == 5 and "present" not in batch:
+        if "present" not in batch and batch["images"].dim() == 5:
             batch = as_ego_alone(batch)
         features = self.encode(batch)
         fused = self.fusion_net(features, batch["present"], batch["agent_to_ego"], self.config.query_grid)
