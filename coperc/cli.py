@@ -92,7 +92,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     device = _device(args.device)
     try:
-        config = load_train_config(args.config, {"fusion": args.fusion, "init_from": args.init_from})
+        config = load_train_config(args.config, {"fusion": args.fusion, "init_from": args.init_from,
+                                                 "seed": args.seed})
         best = train(config, args.data, args.out, resume=args.resume, device=device)
     except (TrainConfigError, DatasetError, CheckpointError) as exc:
         raise UserError(str(exc)) from None
@@ -225,6 +226,90 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def _coop_checkpoints(specs: list[str] | None) -> list[tuple[str, Path]]:
+    """--coop NAME=PATH values, or every shipped coop-<name>.pt."""
+    from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS
+    from coperc.models.checkpoint import WEIGHTS_DIR
+
+    if not specs:
+        return [(name, WEIGHTS_DIR / f"coop-{name}.pt") for name in KNOWN_FEATURE_FUSIONS
+                if (WEIGHTS_DIR / f"coop-{name}.pt").is_file()]
+    out = []
+    for spec in specs:
+        name, sep, path = spec.partition("=")
+        if not sep or name not in KNOWN_FEATURE_FUSIONS or not path:
+            raise UserError(f"--coop {spec!r}: expected NAME=CHECKPOINT with NAME one of "
+                            f"{', '.join(KNOWN_FEATURE_FUSIONS)}")
+        out.append((name, Path(path)))
+    return out
+
+
+def _frame_rate(data: str, split: str) -> float:
+    """The simulation rate a coperc dataset records in data_protocol.yaml (10 Hz if none says)."""
+    import yaml
+
+    for protocol in sorted(Path(data, split).glob("*/data_protocol.yaml")):
+        rate = (yaml.safe_load(protocol.read_text()) or {}).get("frame_rate_hz")
+        if isinstance(rate, (int, float)) and rate > 0:
+            return float(rate)
+    return 10.0
+
+
+def cmd_bench_coop(args: argparse.Namespace) -> int:
+    """The cooperative benchmark: every fusion strategy on a split, under two links and a byte sweep."""
+    import json
+
+    import torch
+
+    from coperc.data.opv2v import DatasetError
+    from coperc.eval.coop_bench import BenchModels, LinkCondition, format_markdown, plot_bytes, run_coop_bench
+    from coperc.models.checkpoint import CheckpointError, load
+    from coperc.models.coop import CooperativeTVB
+
+    if not 0.0 <= args.loss < 1.0 or args.latency_ms < 0:
+        raise UserError(f"--loss must be in [0, 1) and --latency-ms >= 0, got {args.loss} and {args.latency_ms}")
+    torch.set_num_threads(args.threads)
+    coop: dict[str, list] = {}
+    try:
+        tvb = load(args.tvb)
+        cvt = None if args.cvt == "none" else load(args.cvt)
+        for name, path in _coop_checkpoints(args.coop):
+            ckpt = load(path)
+            if not isinstance(ckpt.model, CooperativeTVB) or ckpt.model.fusion_name != name:
+                raise UserError(f"--coop {name}={path}: holds a {ckpt.kind} model"
+                                + (f" with {ckpt.model.fusion_name}" if isinstance(ckpt.model, CooperativeTVB) else ""))
+            coop.setdefault(name, []).append((str(path), ckpt.model))
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    if tvb.kind != "tvb" or (cvt is not None and cvt.kind != "cvt"):
+        raise UserError(f"--tvb must hold a tvb model (got {tvb.kind}) and --cvt a cvt model")
+    if not coop:
+        print("coperc bench coop: no cooperative checkpoints (coperc/weights/coop-*.pt or --coop): "
+              "map fusion only", file=sys.stderr)
+    conditions = [LinkCondition("perfect"),
+                  LinkCondition(f"{args.latency_ms:g} ms, {100 * args.loss:g} % loss", args.latency_ms, args.loss)]
+    budgets = [None] + sorted(set(args.budgets), reverse=True)
+    try:
+        result = run_coop_bench(args.data, BenchModels(tvb.model, None if cvt is None else cvt.model, coop),
+                                split=args.split, samples=args.samples, budgets=budgets, conditions=conditions,
+                                limit=args.limit, seed=args.seed, frame_rate=_frame_rate(args.data, args.split))
+    except DatasetError as exc:
+        raise UserError(str(exc)) from None
+    result["meta"]["checkpoints"] = {"tvb": args.tvb, "cvt": args.cvt,
+                                     "coop": {n: [p for p, _ in e] for n, e in coop.items()}}
+    table = format_markdown(result)
+    print(table)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot_bytes(result, args.plot)
+        print(f"wrote {args.plot}")
+    return 0
+
+
 def _device(name: str) -> str:
     import torch
 
@@ -304,6 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
                         "disconet (overrides the config's `fusion`)")
     p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
                    help="start from the weights of this TVB checkpoint (overrides the config's `init_from`)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of initialisation, batch order and latent draws (overrides the config's `seed`)")
     p.set_defaults(run=cmd_train)
 
     p = sub.add_parser("eval", help="score a checkpoint: IoU (per frame and accumulated), ECE, GED^2",
@@ -353,14 +440,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("agent_args", nargs=argparse.REMAINDER, help="the agent's own arguments")
     p.set_defaults(run=cmd_agent)
 
-    p = sub.add_parser("bench", help="print performance figures (model latency and parameters)",
-                       description="CPU inference latency and parameter counts of the CVT baseline and TVB "
-                                   "for several K and N, measured in one run, as ratios.")
-    p.add_argument("what", choices=("model",), help="what to measure")
-    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
-    p.add_argument("--repeats", type=_positive, default=7, help="timed rounds (default 7)")
-    p.add_argument("--threads", type=_positive, default=1, help="torch threads (default 1)")
-    p.set_defaults(run=cmd_bench)
+    p = sub.add_parser("bench", help="print figures: model latency (model) or the cooperative benchmark (coop)",
+                       description="Benchmarks that print figures. `coperc bench model`: CPU latency and "
+                                   "parameters of CVT and TVB for several K and N. `coperc bench coop`: "
+                                   "every fusion strategy on a dataset split (Table II's analogue).")
+    bench = p.add_subparsers(dest="what", required=True, metavar="WHAT")
+    q = bench.add_parser("model", help="CPU inference latency and parameter counts, as ratios",
+                         description="CPU inference latency and parameter counts of the CVT baseline and TVB "
+                                     "for several K and N, measured in one run, as ratios.")
+    q.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    q.add_argument("--repeats", type=_positive, default=7, help="timed rounds (default 7)")
+    q.add_argument("--threads", type=_positive, default=1, help="torch threads (default 1)")
+    q.set_defaults(run=cmd_bench)
+    q = bench.add_parser("coop", help="the cooperative benchmark: IoU of every fusion strategy, links, bytes",
+                         description="Score no fusion (CVT, TVB), map fusion (mean, max, attention, TVB-BAF "
+                                     "across vehicles) and feature fusion (F-Cooper, AttFuse, V2VNet, DiscoNet) "
+                                     "on the groups of a dataset split (the first CAV of each timestamp is the "
+                                     "ego), under a perfect link, under latency with loss, and against a byte "
+                                     "budget per message. Prints markdown tables; see docs/results.md.")
+    q.add_argument("--data", required=True, help="OPV2V-layout dataset root (coperc dataset; stride 1 makes "
+                                                 "the latency exact)")
+    q.add_argument("--split", default="test", choices=("train", "validate", "test"), help="split (default test)")
+    q.add_argument("--tvb", default=str(Path(__file__).resolve().parent / "weights" / "tvb.pt"),
+                   help="single-agent TVB: every agent's encoder and maps (default: the shipped one)")
+    q.add_argument("--cvt", default=str(Path(__file__).resolve().parent / "weights" / "cvt.pt"),
+                   help="CVT baseline for the no-fusion row, or 'none' (default: the shipped one)")
+    q.add_argument("--coop", action="append", metavar="NAME=CHECKPOINT",
+                   help="a cooperative TVB to score (repeat; several per NAME are averaged as seeds, "
+                        "the first is used for the byte sweep); default: every coperc/weights/coop-NAME.pt")
+    q.add_argument("--samples", type=_positive, default=10, help="TVB candidates per frame (default 10)")
+    q.add_argument("--latency-ms", type=float, default=100.0, help="latency of the degraded link (default 100)")
+    q.add_argument("--loss", type=float, default=0.2, help="message loss of the degraded link (default 0.2)")
+    q.add_argument("--budgets", type=_positive, nargs="*", default=[100_000, 30_000, 10_000, 3_000, 1_000],
+                   metavar="BYTES", help="byte budgets per message for the sweep, besides unlimited "
+                                         "(default 100000 30000 10000 3000 1000)")
+    q.add_argument("--limit", type=_positive, default=None, help="score only the first N groups")
+    q.add_argument("--seed", type=int, default=0, help="seed of latent draws and losses (default 0)")
+    q.add_argument("--threads", type=_positive, default=2, help="torch threads (default 2)")
+    q.add_argument("--json", default=None, help="write every figure to this JSON file")
+    q.add_argument("--plot", default=None, help="write IoU against bytes per message to this PNG")
+    q.set_defaults(run=cmd_bench_coop)
     return parser
 
 

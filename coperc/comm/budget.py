@@ -126,7 +126,8 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
 
     `ladder` lists codecs most faithful first (dense and sparse may be mixed; see the
     module doc for how they are weighed). `score` is the (H, W) map sparse codecs select cells
-    by (default: the max over the other axes of what is sent); `fill` is what unsent cells
+    by (default: the max over the other axes of what is sent, of its magnitude for `features`,
+    which have no background level); `fill` is what unsent cells
     decode to. `budget_bytes` None means unlimited: the first dense codec is used.
     """
     x = np.ascontiguousarray(array, dtype=np.float32)
@@ -164,7 +165,8 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
             return dense_decision(x[:lo], found, f" on {lo} of {shape[0]} candidates")
         x = x[:1]
     if sparse:
-        sel = score if score is not None else x.reshape(-1, cells).max(axis=0).reshape(shape[-2:])
+        magnitude = np.abs(x) if kind == PayloadKind.FEATURES else x
+        sel = score if score is not None else magnitude.reshape(-1, cells).max(axis=0).reshape(shape[-2:])
         pick = _best_sparse(x, sparse, body_budget, np.asarray(sel, dtype=np.float32), fill)
         if pick is not None:
             spec, t, sent, body = pick

@@ -1,8 +1,11 @@
 """Fusion in the ego frame: warping (warp.py), map-level strategies (strategies.py) and learned
-feature-level strategies on warped BEV features (learned.py)."""
+feature-level strategies on warped BEV features (learned.py). `feature_level.FeatureLevelFusion`
+(a trained cooperative TVB behind the map-level strategies' interface) is imported from its
+module, not from here: it needs coperc.models, which itself imports this package."""
 
 from coperc.fusion.strategies import (
     KNOWN_STRATEGIES,
+    AgentFeatures,
     AgentMaps,
     AttentionFusion,
     CooperativeBAF,
@@ -36,6 +39,7 @@ __all__ = [
     "V2VNet",
     "build_feature_fusion",
     "KNOWN_STRATEGIES",
+    "AgentFeatures",
     "AgentMaps",
     "AttentionFusion",
     "CooperativeBAF",

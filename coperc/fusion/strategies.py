@@ -67,16 +67,41 @@ class AgentMaps:
 
 
 @dataclass
+class AgentFeatures:
+    """One agent's BEV features (C, h, w) in its own vehicle frame (on the model's query grid),
+    with its vehicle-to-ego transform (4, 4): what feature-level strategies fuse. They warp
+    the features themselves (`coperc.fusion.learned.FeatureFusion`)."""
+
+    features: torch.Tensor
+    to_ego: torch.Tensor
+
+    def __post_init__(self) -> None:
+        self.to_ego = torch.as_tensor(self.to_ego, dtype=torch.float32)
+        if self.features.dim() != 3 or tuple(self.to_ego.shape) != (4, 4):
+            raise ValueError(f"agent features must be (C, h, w) with a (4, 4) transform, got "
+                             f"{tuple(self.features.shape)} and {tuple(self.to_ego.shape)}")
+
+
+@dataclass
 class FusionInput:
     """What the ego fuses: its own candidates (N, 3, H, W), the received agents, and optionally
-    `ego_fused` (3, H, W), the ego's own TVB + BAF probabilities."""
+    `ego_fused` (3, H, W), the ego's own TVB + BAF probabilities.
+
+    For feature-level strategies: `features`, the BEV features of the ego (first, identity
+    transform) and of every peer whose features arrived; `seed` seeds the latent draws of a
+    strategy that decodes them, so that a rerun gives the same maps. Map-level strategies read
+    the maps, feature-level ones the features; a run fills in what its strategies need.
+    """
 
     ego: torch.Tensor
     agents: Sequence[AgentMaps] = field(default_factory=tuple)
     ego_fused: torch.Tensor | None = None
+    features: Sequence[AgentFeatures] = field(default_factory=tuple)
+    seed: int = 0
 
     def __post_init__(self) -> None:
         self.agents = tuple(self.agents)
+        self.features = tuple(self.features)
         if self.ego.dim() != 4 or self.ego.shape[1] != NUM_CLASSES or self.ego.shape[0] < 1:
             raise ValueError(f"ego candidates must be (N, {NUM_CLASSES}, H, W), got {tuple(self.ego.shape)}")
         size = tuple(self.ego.shape[-2:])
