@@ -18,10 +18,9 @@ from coperc.config import load_scenario
 from coperc.eval.evaluate import bev_panel
 from coperc.eval.pictures import save_png
 from coperc.eval.report import write_json, write_report
-from coperc.fusion import build_strategies
 from coperc.models.checkpoint import CheckpointError, load
 from coperc.runtime import protocol
-from coperc.runtime.run import checkpoint_of
+from coperc.runtime.run import RunError, build_run_strategies, checkpoint_of
 from coperc.runtime.ego import EgoNode
 from coperc.runtime.vehicle import OWN_LEVEL
 from coperc.sim.state import StateError, decode_frame
@@ -87,8 +86,7 @@ class Inbox:
                 continue
             if item.latency_s is not None:
                 self.latency_ms.append(1e3 * item.latency_s)
-            name = f"{OWN_LEVEL}/{kind}" if level == OWN_LEVEL else level
-            self.messages.setdefault((msg.frame, cav), {})[name] = msg
+            self.messages.setdefault((msg.frame, cav), {})[f"{level}/{kind}"] = msg
         for item in self.reports.drain():
             got = True
             try:
@@ -134,7 +132,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
     checkpoint = load(args.checkpoint or checkpoint_of(scn))
-    node = EgoNode(scn, build_strategies(scn.fusion.strategies, checkpoint.model.fusion), scn.seed)
+    node = EgoNode(scn, build_run_strategies(scn, checkpoint.model), scn.seed)
     slots, ego_slot = scn.cavs.count, scn.cavs.ego
     ego_slots = list(range(slots)) if args.every_ego else [ego_slot]
     out = Path(args.out)
@@ -174,8 +172,10 @@ def main(argv: list[str] | None = None) -> int:
                 own = inbox.messages[(index, ego_cav)]
                 received = {cav: {k: m for k, m in levels.items() if not k.startswith(OWN_LEVEL)}
                             for (f, cav), levels in inbox.messages.items() if f == index and cav != ego_cav}
+                own_features = own.get(f"{OWN_LEVEL}/features")
                 target, fused = node.step(frame, ego_cav, own[f"{OWN_LEVEL}/candidates"].array,
-                                          own[f"{OWN_LEVEL}/confidence"].array, received)
+                                          own[f"{OWN_LEVEL}/confidence"].array, received,
+                                          None if own_features is None else own_features.array)
                 if index in picture_frames and slot == ego_slot:
                     pictures.append(_picture(out, index, target, fused))
             inbox.forget(index)
@@ -224,6 +224,6 @@ def _picture(out: Path, index: int, target: np.ndarray, fused: dict[str, dict[st
 if __name__ == "__main__":
     try:
         sys.exit(main())
-    except (BusError, CheckpointError) as exc:
+    except (BusError, CheckpointError, RunError) as exc:
         print(f"ego: {exc}", file=sys.stderr)
         sys.exit(2)

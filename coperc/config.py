@@ -36,6 +36,7 @@ LineupKind = Literal["controlled", "nearest"]
 Lighting = Literal["day", "dusk", "night"]
 FusionName = Literal["ego", "mean", "max", "baf", "attention",
                      "fcooper", "attfuse", "v2vnet", "disconet"]
+FEATURE_LEVEL = ("fcooper", "attfuse", "v2vnet", "disconet")   # strategies that fuse BEV features
 
 
 @dataclass(frozen=True)
@@ -149,7 +150,27 @@ class FusionSection:
     strategies: tuple[FusionName, ...] = _spec(
         factory=lambda: ("ego", "mean", "max", "baf", "attention"))
     payload: Literal["confidence", "candidates"] = _spec(
-        "confidence", doc="what vehicles send: their fused map, or their BEV candidates")
+        "confidence", doc="what vehicles send for map-level strategies: their fused map, or their BEV "
+                          "candidates (feature-level ones, fcooper attfuse v2vnet disconet, get BEV features)")
+
+    feature_samples: int = _spec(
+        10, lo=1, hi=1000, doc="candidates a feature-level strategy decodes at the ego, once per link setting "
+                               "of the sweep (fewer than model.samples: the sweep multiplies the cost)")
+
+    @property
+    def feature_level(self) -> tuple[str, ...]:
+        """The strategies that fuse BEV features (each needs a cooperative TVB checkpoint)."""
+        return tuple(s for s in self.strategies if s in FEATURE_LEVEL)
+
+
+@dataclass(frozen=True)
+class CoopCheckpoints:
+    """The cooperative TVB (coop_tvb checkpoint) each feature-level strategy runs at the ego."""
+
+    fcooper: Path | None = _spec(None, doc="null: coperc/weights/coop-fcooper.pt")
+    attfuse: Path | None = _spec(None, doc="null: coperc/weights/coop-attfuse.pt")
+    v2vnet: Path | None = _spec(None, doc="null: coperc/weights/coop-v2vnet.pt")
+    disconet: Path | None = _spec(None, doc="null: coperc/weights/coop-disconet.pt")
 
 
 @dataclass(frozen=True)
@@ -158,6 +179,8 @@ class ModelSection:
 
     checkpoint: Path | None = _spec(None, doc="a file that must exist (null: the TVB weights shipped in coperc/weights)")
     samples: int = _spec(30, lo=1, hi=1000, doc="BEV candidates per frame")
+    coop: CoopCheckpoints = _spec(factory=CoopCheckpoints,
+                                  doc="checkpoints of the feature-level strategies (their encoder must be the vehicles')")
 
 
 @dataclass(frozen=True)

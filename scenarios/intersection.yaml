@@ -38,4 +38,4 @@ comm:
   jitter_ms: 10
   loss: [0, 0.2]
 fusion:
-  strategies: [ego, mean, max, baf, attention]
+  strategies: [ego, mean, max, baf, attention, fcooper, attfuse]

@@ -25,8 +25,9 @@ import yaml
 from coperc.comm.bus import Bus, BusConfig, free_port
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import PayloadKind, encode_message
-from coperc.config import load_scenario
-from coperc.models.checkpoint import build_model, save
+from coperc.config import FEATURE_LEVEL, load_scenario
+from coperc.models.checkpoint import build_model, load, save
+from coperc.models.coop import CooperativeTVB
 from coperc.models.config import PRESETS
 from coperc.runtime import protocol
 from coperc.runtime.ego import link_settings
@@ -45,14 +46,21 @@ def tiny_scenario(tmp_path: Path, cavs: int) -> Path:
                                  backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2,
                                  latent_channels=(8, 8, 8), decoder_channels=(8, 8), head_channels=8)
     checkpoint = tmp_path / "tiny.pt"
-    save(checkpoint, build_model("tvb", config).eval(), config)
+    tvb = build_model("tvb", config).eval()
+    save(checkpoint, tvb, config)
     doc = yaml.safe_load((ROOT / "scenarios" / "intersection.yaml").read_text())
+    # the default scenario's feature-level strategies, each a cooperative TVB over the tiny TVB
+    coop = {}
+    for name in doc["fusion"]["strategies"]:
+        if name in FEATURE_LEVEL:
+            coop[name] = str(tmp_path / f"coop-{name}.pt")
+            save(coop[name], CooperativeTVB.from_tvb(tvb, name), config)
     doc["env"]["config"]["controlled_vehicles"] = cavs
     doc["cavs"]["count"] = cavs
     doc["cameras"].update(width=64, height=48)
     doc["bev"] = {"cells": 32, "resolution": 2.0}
     doc["comm"].update(bandwidth_mbps=[0.1, None], latency_ms=[0, 100], loss=[0, 0.5])
-    doc["model"] = {"checkpoint": str(checkpoint), "samples": 4}
+    doc["model"] = {"checkpoint": str(checkpoint), "samples": 4, "coop": coop}
     path = tmp_path / "tiny.yaml"
     path.write_text(yaml.safe_dump(doc))
     return path
@@ -107,6 +115,16 @@ def test_run_is_deterministic_and_writes_the_report(tmp_path):
     assert by[("loss=0", "mean")]["lost"] == 0 and by[("loss=0.5", "mean")]["lost"] > 0
     # At 0.1 Mbps (1250 bytes a frame at 10 Hz) nothing larger is ever sent.
     assert by[("bw=0.1", "mean")]["bytes_per_frame"] <= 1250
+    # feature-level strategies run on BEV features, sent through the same budget
+    features = [n for n in names if n in FEATURE_LEVEL]
+    assert features, "the default scenario lists feature-level strategies"
+    for name in features:
+        assert by[("bw=0.1", name)]["payload"] == "features" and by[("bw=0.1", name)]["bytes_per_frame"] <= 1250
+        grid = load(scn.model.checkpoint).config.query_grid            # unlimited: dense float32 + header
+        assert by[("bw=inf", name)]["bytes_per_frame"] == 16 * grid.height * grid.width * 4 + 96
+        assert by[("bw=inf", name)]["delivered"] == by[("bw=inf", "mean")]["delivered"] > 0
+    assert by[("bw=inf", "mean")]["payload"] == "confidence" and by[("bw=inf", "ego")]["payload"] is None
+    assert "| features |" in report.read_text()
 
 
 def test_every_cav_as_ego_in_turn_pools_both_egos(tmp_path):
@@ -193,5 +211,16 @@ def test_bad_checkpoint_is_reported_before_any_process_starts(tmp_path):
     scn = load_scenario(scenario)
     other = dataclasses.replace(scn, bev=dataclasses.replace(scn.bev, cells=64))
     with pytest.raises(RunError, match="grid"):
+        run(other, str(scenario), tmp_path / "never", frames=2)
+    assert not (tmp_path / "never").exists()
+    # a feature-level strategy whose model decodes another encoder's features
+    torch.manual_seed(1)
+    stranger = tmp_path / "stranger.pt"
+    model = CooperativeTVB.from_config(load(scn.model.checkpoint).config, "attfuse")
+    save(stranger, model, model.config)
+    other = dataclasses.replace(scn, fusion=dataclasses.replace(scn.fusion, strategies=("ego", "attfuse")),
+                                model=dataclasses.replace(scn.model, coop=dataclasses.replace(scn.model.coop,
+                                                                                               attfuse=stranger)))
+    with pytest.raises(RunError, match="stranger.pt: strategy 'attfuse' was trained on the features of another"):
         run(other, str(scenario), tmp_path / "never", frames=2)
     assert not (tmp_path / "never").exists()

@@ -453,21 +453,25 @@ def _sweep_section(results, sweep: str) -> list[str]:
         body.append([strat] + cells)
     lines += _md_table(["strategy"] + labels, body) + [""]
 
-    # Every strategy that fuses peers sees the same link in a setting: one row per level.
+    # Every strategy that fuses the same payload kind sees the same link in a setting: one row
+    # per level and payload (maps for map-level strategies, features for feature-level ones).
     lines += [f"Traffic per {sweep} level (bytes per message on the wire, per link per frame; "
-              "the same for every strategy that fuses peers):", ""]
+              "the same for every strategy that fuses that payload):", ""]
     body = []
     for lab, s in zip(labels, settings):
-        rows = [lookup.get((str(s.get("id")), strat)) for strat in strategies]
-        row = next((r for r in rows if r is not None and r.get("bytes_per_frame") is not None),
-                   next((r for r in rows if r is not None), None))
-        if row is None:
+        rows = [r for r in (lookup.get((str(s.get("id")), strat)) for strat in strategies) if r is not None]
+        if not rows:
             continue
-        body.append([lab, _bytes_str(row.get("bytes_per_frame")), _codecs_str(row),
-                     _int_or_missing(row.get("delivered")), _int_or_missing(row.get("late")),
-                     _int_or_missing(row.get("lost")), _int_or_missing(row.get("out_of_range")),
-                     _int_or_missing(row.get("not_sent"))])
-    lines += _md_table([sweep, "bytes/frame", "codec(s)", "delivered", "late", "lost", "out of range",
+        by_payload: dict[Any, Mapping[str, Any]] = {}
+        for r in rows:
+            if r.get("bytes_per_frame") is not None:
+                by_payload.setdefault(r.get("payload"), r)
+        for payload, row in (by_payload or {None: rows[0]}).items():
+            body.append([lab, payload or MISSING, _bytes_str(row.get("bytes_per_frame")), _codecs_str(row),
+                         _int_or_missing(row.get("delivered")), _int_or_missing(row.get("late")),
+                         _int_or_missing(row.get("lost")), _int_or_missing(row.get("out_of_range")),
+                         _int_or_missing(row.get("not_sent"))])
+    lines += _md_table([sweep, "payload", "bytes/frame", "codec(s)", "delivered", "late", "lost", "out of range",
                         "not sent (nothing fit)"], body) + [""]
     return lines
 

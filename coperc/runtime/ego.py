@@ -7,6 +7,12 @@ loss, range, pose noise: simulated time, seeded), then fuses at the frame's dead
 newest message of each peer that has arrived by then, warped from the sender's pose at capture
 into the ego's pose now. A message that arrives after the next frame has started is late: it is
 used at a later frame (misplaced, as on the road) or superseded.
+
+With feature-level strategies in the scenario every peer sends two payloads per level, its map
+(`fusion.payload`) and its BEV features, and each kind travels its own copy of the setting's
+channel, seeded alike: the same messages are lost on both, and each arrives after its own
+transmission time. Map-level strategies fuse what arrived of the maps, feature-level ones what
+arrived of the features.
 """
 
 from __future__ import annotations
@@ -21,11 +27,11 @@ import torch
 
 from coperc.comm.channel import Channel, ChannelConfig
 from coperc.comm.wire import Message
-from coperc.config import Scenario
+from coperc.config import FEATURE_LEVEL, Scenario
 from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
 from coperc.eval.metrics import IoUAccumulator
-from coperc.fusion import AgentMaps, FusionInput, FusionStrategy
-from coperc.geometry import BevGrid, pose_matrix
+from coperc.fusion import AgentFeatures, AgentMaps, FusionInput, FusionStrategy
+from coperc.geometry import BevGrid, invert, pose_matrix
 from coperc.models.config import NUM_CLASSES
 from coperc.runtime.vehicle import bandwidth_levels, level_name
 from coperc.sim.bev import bev_ground_truth
@@ -97,67 +103,75 @@ class EgoNode:
         self.settings = link_settings(scenario)
         self.dt = 1.0 / scenario.frame_rate
         comm = scenario.comm
-        self.channels = {s.id: Channel(ChannelConfig(
-            latency_ms=s.latency_ms, jitter_ms=comm.jitter_ms, bandwidth_mbps=s.bandwidth_mbps, loss=s.loss,
+        self.map_kind = scenario.fusion.payload
+        self.kinds = [self.map_kind] + (["features"] if any(f.name in FEATURE_LEVEL for f in strategies) else [])
+        links = [(s.id, kind) for s in self.settings for kind in self.kinds]
+        setting_of = {s.id: s for s in self.settings}
+        self.channels = {(sid, kind): Channel(ChannelConfig(
+            latency_ms=setting_of[sid].latency_ms, jitter_ms=comm.jitter_ms,
+            bandwidth_mbps=setting_of[sid].bandwidth_mbps, loss=setting_of[sid].loss,
             burst_length=comm.burst_length, range_m=comm.range_m, pose_noise=comm.pose_noise.enabled,
             sigma_xy_m=comm.pose_noise.sigma_xy_m, sigma_yaw_deg=comm.pose_noise.sigma_yaw_deg), seed)
-            for s in self.settings}
-        # per setting, per link (receiver, sender): its messages in the air or newest arrived
-        self.in_flight: dict[str, dict[tuple[int, int], list[_InFlight]]] = {s.id: {} for s in self.settings}
+            for sid, kind in links}
+        # per (setting, payload kind), per link (receiver, sender): its messages in the air or newest arrived
+        self.in_flight: dict[tuple[str, str], dict[tuple[int, int], list[_InFlight]]] = {k: {} for k in links}
         self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
-        self.links = {s.id: _LinkStats() for s in self.settings}
+        self.links = {k: _LinkStats() for k in links}
+        self.seed = seed
         self.timing_ms: Counter = Counter()
 
     @torch.inference_mode()
     def step(self, frame: WorldFrame, ego_cav: int, own_candidates: np.ndarray, own_fused: np.ndarray,
-             received: dict[int, dict[str, Message]]) -> tuple[np.ndarray, dict[str, dict[str, np.ndarray]]]:
+             received: dict[int, dict[str, Message]], own_features: np.ndarray | None = None
+             ) -> tuple[np.ndarray, dict[str, dict[str, np.ndarray]]]:
         """Fuse and score one frame as seen by `ego_cav`.
 
         Returns the ego's ground truth (3, H, W) bool and the fused probabilities per setting id
         and strategy name.
 
-        received: peer vehicle id -> level name -> its message captured at this frame. Calling
-        this for several egos of one frame (every CAV as ego in turn) scores them all into the
-        same figures: each ego has its own links.
+        received: peer vehicle id -> "<level name>/<payload kind>" -> its message captured at
+        this frame. own_features: the ego's BEV features (C, h, w), needed by feature-level
+        strategies. Calling this for several egos of one frame (every CAV as ego in turn) scores
+        them all into the same figures: each ego has its own links.
         """
         t0 = time.perf_counter()
         ego = frame.vehicle(ego_cav)
         ego_pose = ego.pose()
         target = bev_ground_truth(frame.road, [v for v in frame.vehicles if v.vehicle_id != ego_cav],
                                   ego_pose, self.grid)
-        inputs_base = dict(ego=torch.from_numpy(own_candidates), ego_fused=torch.from_numpy(own_fused))
+        own = []
+        if "features" in self.kinds:
+            if own_features is None:
+                raise ValueError("feature-level strategies need the ego's own BEV features")
+            own = [AgentFeatures(torch.from_numpy(own_features), torch.eye(4))]
+        inputs_base = dict(ego=torch.from_numpy(own_candidates), ego_fused=torch.from_numpy(own_fused),
+                           seed=(self.seed * 1_000_003 + frame.index) * 1_009 + ego_cav)
         deadline = frame.time + self.dt
-        warped: dict[tuple[int, int, tuple[float, float, float]], AgentMaps] = {}
+        world_to_ego = invert(ego_pose)
+        placed: dict[tuple, AgentMaps | AgentFeatures] = {}
         out: dict[str, dict[str, np.ndarray]] = {}
         fused_by_inputs: dict[tuple, dict[str, np.ndarray]] = {}
         fuse_s = 0.0
         for setting in self.settings:
-            self._transmit(setting, frame, ego_cav, ego, received)
-            agents, used = [], []
-            links = self.in_flight[setting.id]
-            for (receiver, sender), flights in sorted(links.items()):
-                if receiver != ego_cav:
-                    continue
-                arrived = [f for f in flights if f.arrival < deadline]
-                if not arrived:
-                    continue
-                newest = max(arrived, key=lambda f: f.message.capture_time)
-                # Keep the newest arrived and everything still in the air.
-                links[(receiver, sender)] = [f for f in flights if f.arrival >= deadline or f is newest]
-                if frame.time - newest.message.capture_time > MAX_AGE_S:
-                    continue
-                key = (sender, id(newest.message), newest.pose)
-                if key not in warped:
-                    msg = newest.message
-                    warped[key] = AgentMaps.from_message(torch.from_numpy(msg.array), pose_matrix(*newest.pose),
-                                                         ego_pose, self.grid)
-                agents.append(warped[key])
-                used.append(key)
+            arrived_by_kind: dict[str, list] = {}
+            used = []
+            for kind in self.kinds:
+                self._transmit(setting, kind, frame, ego_cav, ego, received)
+                arrived_by_kind[kind] = []
+                for sender, newest in self._newest_arrived(setting, kind, ego_cav, frame.time, deadline):
+                    key = (kind, sender, id(newest.message), newest.pose)
+                    if key not in placed:
+                        array, pose = torch.from_numpy(newest.message.array), pose_matrix(*newest.pose)
+                        placed[key] = (AgentFeatures(array, world_to_ego @ pose) if kind == "features"
+                                       else AgentMaps.from_message(array, pose, ego_pose, self.grid))
+                    arrived_by_kind[kind].append(placed[key])
+                    used.append(key)
             t1 = time.perf_counter()
             # Settings that deliver the same messages (e.g. every lossless, on-time link) fuse once.
             signature = tuple(sorted(used))
             if signature not in fused_by_inputs:
-                inputs = FusionInput(agents=agents, **inputs_base)
+                inputs = FusionInput(agents=arrived_by_kind[self.map_kind],
+                                     features=own + arrived_by_kind.get("features", []), **inputs_base)
                 fused_by_inputs[signature] = {s.name: s.fuse(inputs).numpy() for s in self.strategies}
             out[setting.id] = fused_by_inputs[signature]
             for name, fused in out[setting.id].items():
@@ -167,10 +181,25 @@ class EgoNode:
         self.timing_ms["score_ms"] += 1e3 * (time.perf_counter() - t0 - fuse_s)
         return target, out
 
-    def _transmit(self, setting: LinkSetting, frame: WorldFrame, ego_cav: int, ego, received) -> None:
-        channel, stats = self.channels[setting.id], self.links[setting.id]
+    def _newest_arrived(self, setting: LinkSetting, kind: str, ego_cav: int, now: float, deadline: float):
+        """(sender, its newest message arrived by `deadline`) for every peer of `ego_cav` with one
+        young enough to fuse; older arrivals are forgotten, those still in the air kept."""
+        links = self.in_flight[(setting.id, kind)]
+        for (receiver, sender), flights in sorted(links.items()):
+            if receiver != ego_cav:
+                continue
+            arrived = [f for f in flights if f.arrival < deadline]
+            if not arrived:
+                continue
+            newest = max(arrived, key=lambda f: f.message.capture_time)
+            links[(receiver, sender)] = [f for f in flights if f.arrival >= deadline or f is newest]
+            if now - newest.message.capture_time <= MAX_AGE_S:
+                yield sender, newest
+
+    def _transmit(self, setting: LinkSetting, kind: str, frame: WorldFrame, ego_cav: int, ego, received) -> None:
+        channel, stats = self.channels[(setting.id, kind)], self.links[(setting.id, kind)]
         for sender in sorted(received):
-            msg = received[sender].get(level_name(setting.level))
+            msg = received[sender].get(f"{level_name(setting.level)}/{kind}")
             if msg is None:
                 stats.not_sent += 1
                 continue
@@ -189,19 +218,21 @@ class EgoNode:
             if delivery.arrival_time >= msg.capture_time + self.dt:
                 stats.late += 1
             pose = channel.noisy_pose(sender, msg.pose)
-            self.in_flight[setting.id].setdefault((ego_cav, sender), []).append(_InFlight(delivery.arrival_time, msg, pose))
+            self.in_flight[(setting.id, kind)].setdefault((ego_cav, sender), []).append(
+                _InFlight(delivery.arrival_time, msg, pose))
 
     def results(self) -> list[dict[str, object]]:
         """One row per (setting, strategy) in the results.json schema."""
         rows = []
         for setting in self.settings:
-            stats = self.links[setting.id]
             for strategy in self.strategies:
+                kind = "features" if strategy.name in FEATURE_LEVEL else self.map_kind
+                stats = self.links[(setting.id, kind)]
                 acc = self.scores[(setting.id, strategy.name)]
                 opv2v, cvt = acc.opv2v(), acc.cvt()
                 sends = strategy.name != "ego"
                 rows.append({
-                    "setting": setting.id, "strategy": strategy.name,
+                    "setting": setting.id, "strategy": strategy.name, "payload": kind if sends else None,
                     "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
                     "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
                     "mean_iou": finite_or_none(np.nanmean(opv2v)) if np.isfinite(opv2v).any() else None,

@@ -20,11 +20,17 @@ from typing import Callable
 
 from coperc.comm.bus import Bus, BusConfig, free_port
 from coperc.config import Scenario
+import torch
+
+from coperc.fusion import FusionStrategy, build_strategies
+from coperc.fusion.feature_level import FeatureLevelFusion
 from coperc.models.baf import BevAttentionFusion
-from coperc.models.checkpoint import load
+from coperc.models.checkpoint import WEIGHTS_DIR, load
+from coperc.models.coop import CooperativeTVB
+from coperc.models.tvb import TVB
 from coperc.runtime import protocol
 
-DEFAULT_CHECKPOINT = Path(__file__).resolve().parents[1] / "weights" / "tvb.pt"
+DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
 
 
 class RunError(RuntimeError):
@@ -45,8 +51,43 @@ def checkpoint_of(scenario: Scenario) -> Path:
     return Path(scenario.model.checkpoint) if scenario.model.checkpoint else DEFAULT_CHECKPOINT
 
 
+def coop_checkpoints_of(scenario: Scenario) -> dict[str, Path]:
+    """The cooperative TVB checkpoint of each feature-level strategy the scenario lists."""
+    return {name: Path(getattr(scenario.model.coop, name) or WEIGHTS_DIR / f"coop-{name}.pt")
+            for name in scenario.fusion.feature_level}
+
+
+def build_run_strategies(scenario: Scenario, tvb: TVB) -> list[FusionStrategy]:
+    """The scenario's strategies, in its order: map-level ones on `tvb` (the vehicles' model, whose
+    BAF fuses across vehicles) and feature-level ones from their cooperative checkpoints, each
+    checked to decode the features of `tvb`'s encoder (RunError, or CheckpointError naming the file)."""
+    names = scenario.fusion.strategies
+    coop = coop_checkpoints_of(scenario)
+    maps = iter(build_strategies([n for n in names if n not in coop], tvb.fusion))
+    encoder = tvb.encoder.state_dict()
+    out: list[FusionStrategy] = []
+    for name in names:
+        if name not in coop:
+            out.append(next(maps))
+            continue
+        path = coop[name]
+        loaded = load(path)
+        model = loaded.model
+        if not isinstance(model, CooperativeTVB) or model.fusion_name != name:
+            held = f"{loaded.kind} ({model.fusion_name})" if isinstance(model, CooperativeTVB) else loaded.kind
+            raise RunError(f"{path}: strategy {name!r} needs a coop_tvb checkpoint with fusion {name!r}, "
+                           f"this one holds {held}")
+        theirs = model.base.encoder.state_dict()
+        if theirs.keys() != encoder.keys() or not all(torch.equal(theirs[k], encoder[k]) for k in encoder):
+            raise RunError(f"{path}: strategy {name!r} was trained on the features of another encoder than the "
+                           f"vehicles' TVB; train it over that checkpoint (coperc train --init-from ... "
+                           f"--config configs/coop.yaml) or set model.checkpoint to its base")
+        out.append(FeatureLevelFusion(model, scenario.fusion.feature_samples, name))
+    return out
+
+
 def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None:
-    """Every problem that can be seen before a process starts: the checkpoint, its grid, the bus."""
+    """Every problem that can be seen before a process starts: the checkpoints, the grid, the bus."""
     loaded = load(checkpoint)   # CheckpointError names the file
     cfg = loaded.config
     if loaded.kind != "tvb":
@@ -58,6 +99,7 @@ def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None
                        f"{scenario.bev.resolution} m")
     if "baf" in scenario.fusion.strategies and not isinstance(loaded.model.fusion, BevAttentionFusion):
         raise RunError(f"{checkpoint}: fusion strategy 'baf' needs a TVB trained with BAF (use_baf)")
+    build_run_strategies(scenario, loaded.model)
     if connect:
         host, _, port = connect.removeprefix("tcp/").rpartition(":")
         try:

@@ -2,9 +2,11 @@
 
 The vehicle computes once per frame and encodes once per bandwidth level of the sweep: for each
 level the link budget picks the most faithful representation that fits (`comm.budget`), and
-each level's message is published under its own key. The ego's own vehicle also sends its
-candidates and fused map at full precision on the `own` level (the on-board link, outside the
-simulated channel).
+each level's message is published under its own key. When the scenario lists feature-level
+strategies, the vehicle also sends its BEV features (TVB's encoder output) at every level, each
+fitted to the whole budget: map-level and feature-level strategies are each scored as if they
+had the link to themselves. The ego's own vehicle also sends its candidates, fused map (and
+features) at full precision on the `own` level (the on-board link, outside the simulated channel).
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from coperc.sim.world import WorldFrame
 
 OWN_LEVEL = "own"
 _OWN_CODEC = CodecSpec(ValueCodec.FLOAT16)
+_OWN_FEATURES_CODEC = CodecSpec(ValueCodec.FLOAT32)   # features have no [0, 1] range to keep float16 exact
 
 
 def bandwidth_levels(scenario: Scenario) -> list[float | None]:
@@ -65,6 +68,7 @@ class VehicleNode:
         self.rig = CameraRig.from_config(scenario.cameras)
         self.renderer = Renderer(self.rig, scenario.cameras.max_distance, scenario.seed)
         self.kind = PayloadKind.CANDIDATES if scenario.fusion.payload == "candidates" else PayloadKind.CONFIDENCE
+        self.send_features = bool(scenario.fusion.feature_level)
         self.budgets = [bytes_per_frame(bw, scenario.frame_rate) for bw in bandwidth_levels(scenario)]
         self.samples = scenario.model.samples
         k = torch.from_numpy(self.rig.intrinsics).float()[None]
@@ -75,43 +79,50 @@ class VehicleNode:
         return frame.cav_ids[self.slot] if self.slot < len(frame.cav_ids) else None
 
     @torch.inference_mode()
-    def perceive(self, frame: WorldFrame, cav: int) -> tuple[np.ndarray, np.ndarray, dict[str, float]]:
-        """Candidate probabilities (N, 3, H, W) and fused probabilities (3, H, W), float32, + timing."""
+    def perceive(self, frame: WorldFrame, cav: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+        """Candidate probabilities (N, 3, H, W), fused probabilities (3, H, W) and BEV features
+        (C, h, w), float32, + timing."""
         t0 = time.perf_counter()
         views = self.renderer.render(frame, cav)
         t1 = time.perf_counter()
         images = torch.from_numpy(views.images).permute(0, 3, 1, 2).float().div_(255.0)[None]
         # Latent draws seeded by (scenario seed, frame, vehicle): a rerun gives the same candidates.
         generator = torch.Generator().manual_seed((self.scenario.seed * 1_000_003 + frame.index) * 1_009 + cav)
-        out = self.model({"images": images, **self._geometry}, samples=self.samples, generator=generator)
+        features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
+        out = self.model.decode(features, {}, samples=self.samples, generator=generator)
         candidates = torch.sigmoid(out["candidates"][0]).numpy()
         fused = torch.sigmoid(out["fused"][0]).numpy()
         t2 = time.perf_counter()
-        return candidates, fused, {"render_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)}
+        return candidates, fused, features[0].numpy(), {"render_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)}
 
     def step(self, frame: WorldFrame) -> Outgoing | None:
         """Everything this vehicle publishes for `frame` (None if the slot has no vehicle now)."""
         cav = self.cav_of(frame)
         if cav is None:
             return None
-        candidates, fused, timing = self.perceive(frame, cav)
+        candidates, fused, features, timing = self.perceive(frame, cav)
         me = frame.vehicle(cav)
         header = dict(run=self.run_id, sender=cav, frame=frame.index, capture_time=frame.time,
                       pose=(me.x, me.y, me.yaw))
         out = Outgoing(frame.index, cav, timing_ms=timing)
         t0 = time.perf_counter()
         if self.send_own:
-            for kind, array in ((PayloadKind.CANDIDATES, candidates), (PayloadKind.CONFIDENCE, fused)):
-                body = encode(array, _OWN_CODEC)
+            own = [(PayloadKind.CANDIDATES, candidates, _OWN_CODEC), (PayloadKind.CONFIDENCE, fused, _OWN_CODEC)]
+            if self.send_features:
+                own.append((PayloadKind.FEATURES, features, _OWN_FEATURES_CODEC))
+            for kind, array, codec in own:
                 out.messages.append((kind, OWN_LEVEL, encode_message(
-                    kind=kind, codec=_OWN_CODEC, shape=array.shape, body=body, **header)))
+                    kind=kind, codec=codec, shape=array.shape, body=encode(array, codec), **header)))
         if self.send_levels:
-            array = candidates if self.kind == PayloadKind.CANDIDATES else fused
+            sent = [(self.kind, candidates if self.kind == PayloadKind.CANDIDATES else fused)]
+            if self.send_features:
+                sent.append((PayloadKind.FEATURES, features))
             for index, budget in enumerate(self.budgets):
-                decision = choose_representation(array, self.kind, budget)
-                if decision.sent:
-                    message = encode_message(kind=self.kind, codec=decision.codec, shape=decision.shape,
-                                             body=decision.body, **header)
-                    out.messages.append((self.kind, level_name(index), message))
+                for kind, array in sent:
+                    decision = choose_representation(array, kind, budget)
+                    if decision.sent:
+                        message = encode_message(kind=kind, codec=decision.codec, shape=decision.shape,
+                                                 body=decision.body, **header)
+                        out.messages.append((kind, level_name(index), message))
         out.timing_ms["encode_ms"] = 1e3 * (time.perf_counter() - t0)
         return out
