@@ -12,8 +12,10 @@ Cooperative training: with `fusion` set (fcooper, attfuse, v2vnet, disconet) the
 CooperativeTVB (kind "coop_tvb") trained on groups of CAVs (GroupsInMemory: each CAV of a
 timestamp takes a turn as ego in training, the first one is the ego in validation; up to
 `max_agents` within `comm_range_m`), scored on the ego's targets. `init_from` starts from the
-weights of a trained (single-agent) TVB checkpoint. The channel model (latency, loss, pose
-noise) is not applied during training: peers are seen at capture time with exact poses.
+weights of a trained (single-agent) TVB checkpoint. Channel augmentation (cooperative runs):
+`augment_delayed` of the batches show every peer `augment_delay` simulated frames old (placed
+with its pose then, as a late message is), and each peer is dropped with `augment_loss`; by
+default peers are seen at capture time, all of them, with exact poses.
 
 `freeze` keeps TVB parts at their `init_from` weights: they get no gradient, stay in eval mode
 (BatchNorm statistics included) and are not written to the checkpoints, which point at the
@@ -80,6 +82,9 @@ class TrainConfig:
     init_from: str = ""            # checkpoint whose TVB weights the model starts from ("" = scratch)
     freeze: list[str] = field(default_factory=list)  # TVB parts kept at init_from's weights
                                    # (encoder, prior, posterior, flow, decoder, head, fusion)
+    augment_delayed: float = 0.0   # share of cooperative batches whose peers are late ...
+    augment_delay: int = 1         # ... by this many simulated frames (their newest stored sample that old)
+    augment_loss: float = 0.0      # probability that each peer of a cooperative batch is dropped
 
     @property
     def model_kind(self) -> str:
@@ -146,6 +151,11 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
     if config.freeze and (config.kind == "cvt" or not config.init_from):
         raise TrainConfigError(f"{path}: freeze: frozen parts keep init_from's weights, so a TVB run "
                                f"with init_from is needed")
+    if not (0.0 <= config.augment_delayed <= 1.0 and 0.0 <= config.augment_loss < 1.0 and config.augment_delay >= 1):
+        raise TrainConfigError(f"{path}: augment_delayed must be in [0, 1], augment_loss in [0, 1) and "
+                               f"augment_delay >= 1")
+    if (config.augment_delayed or config.augment_loss) and not config.fusion:
+        raise TrainConfigError(f"{path}: augment_*: channel augmentation is for cooperative runs (set fusion)")
     if config.max_agents < 1 or config.comm_range_m < 0:
         raise TrainConfigError(f"{path}: max_agents must be >= 1 and comm_range_m >= 0")
     if config.preset not in PRESETS:
@@ -220,10 +230,15 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     kind, coop = config.model_kind, bool(config.fusion)
     train_split: SplitInMemory | GroupsInMemory
     val_split: SplitInMemory | GroupsInMemory
+    delayed_split: GroupsInMemory | None = None
     if coop:
         groups = {"max_agents": config.max_agents, "comm_range_m": config.comm_range_m}
         train_split = GroupsInMemory.load(data, "train", egos="all", **groups)
         val_split = GroupsInMemory.load(data, "validate", limit=config.val_limit or None, egos="first", **groups)
+        if config.augment_delayed:
+            delayed_split = GroupsInMemory.load(data, "train", egos="all", peer_delay=config.augment_delay, **groups)
+            if delayed_split.names != train_split.names:
+                raise TrainConfigError(f"{data}/train: the groups with late peers do not line up with the others")
     else:
         train_split = SplitInMemory.load(data, "train")
         val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
@@ -255,8 +270,9 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         if log_path.exists():
             log_path.unlink()
     if coop and "encoder" in config.freeze:
-        for split in (train_split, val_split):
-            split.cache_features(model.base.encoder, device=device)
+        for split in (train_split, val_split, delayed_split):
+            if split is not None:
+                split.cache_features(model.base.encoder, device=device)
 
     generator = torch.Generator().manual_seed(config.seed + step)
     order = torch.randperm(len(train_split), generator=generator)
@@ -271,7 +287,12 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
             part.eval()
         if cursor + config.batch_size > len(order):
             order, cursor = torch.randperm(len(train_split), generator=generator), 0
-        batch = train_split.batch(order[cursor:cursor + config.batch_size], device)
+        late = delayed_split is not None and float(torch.rand((), generator=generator)) < config.augment_delayed
+        batch = (delayed_split if late else train_split).batch(order[cursor:cursor + config.batch_size], device)
+        if config.augment_loss:
+            dropped = torch.rand(batch["present"].shape, generator=generator) < config.augment_loss
+            dropped[:, 0] = False    # never the ego
+            batch["present"] = batch["present"] & ~dropped.to(device)
         if config.vehicle_target == "visible":
             batch["bev"][:, 0] *= batch["visibility_corp" if coop else "visibility"]
         cursor += config.batch_size

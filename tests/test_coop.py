@@ -324,3 +324,22 @@ def test_train_with_frozen_parts(tiny_data, tiny_model, tmp_path):
     config.write_text(yaml.safe_dump(doc))
     assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(tmp_path / "x"),
                  "--fusion", "attfuse"]) == 2
+
+
+def test_train_with_channel_augmentation(tiny_data, tiny_model, tmp_path, capsys):
+    doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 2, "batch_size": 2, "val_every": 2,
+           "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0,
+           "augment_delayed": 1.0, "augment_delay": 1, "augment_loss": 0.5}
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "run"
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "disconet"]) == 0
+    assert load(out / "best.pt").extra["train_config"]["augment_loss"] == 0.5
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out)]) == 2
+    assert "channel augmentation is for cooperative runs" in capsys.readouterr().err
+    doc["augment_loss"] = 1.0
+    config.write_text(yaml.safe_dump(doc))
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
+                 "--fusion", "disconet"]) == 2
+    assert "augment_loss in [0, 1)" in capsys.readouterr().err
