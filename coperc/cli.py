@@ -227,7 +227,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def _coop_checkpoints(specs: list[str] | None) -> list[tuple[str, Path]]:
-    """--coop NAME=PATH values, or every shipped coop-<name>.pt."""
+    """(row, path) of --coop NAME[:TAG]=PATH values, or of every shipped coop-<name>.pt."""
     from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS
     from coperc.models.checkpoint import WEIGHTS_DIR
 
@@ -236,11 +236,11 @@ def _coop_checkpoints(specs: list[str] | None) -> list[tuple[str, Path]]:
                 if (WEIGHTS_DIR / f"coop-{name}.pt").is_file()]
     out = []
     for spec in specs:
-        name, sep, path = spec.partition("=")
-        if not sep or name not in KNOWN_FEATURE_FUSIONS or not path:
-            raise UserError(f"--coop {spec!r}: expected NAME=CHECKPOINT with NAME one of "
-                            f"{', '.join(KNOWN_FEATURE_FUSIONS)}")
-        out.append((name, Path(path)))
+        row, sep, path = spec.partition("=")
+        if not sep or row.partition(":")[0] not in KNOWN_FEATURE_FUSIONS or not path:
+            raise UserError(f"--coop {spec!r}: expected NAME=CHECKPOINT or NAME:TAG=CHECKPOINT with NAME one "
+                            f"of {', '.join(KNOWN_FEATURE_FUSIONS)}")
+        out.append((row, Path(path)))
     return out
 
 
@@ -273,12 +273,12 @@ def cmd_bench_coop(args: argparse.Namespace) -> int:
     try:
         tvb = load(args.tvb)
         cvt = None if args.cvt == "none" else load(args.cvt)
-        for name, path in _coop_checkpoints(args.coop):
+        for row, path in _coop_checkpoints(args.coop):
             ckpt = load(path)
-            if not isinstance(ckpt.model, CooperativeTVB) or ckpt.model.fusion_name != name:
-                raise UserError(f"--coop {name}={path}: holds a {ckpt.kind} model"
+            if not isinstance(ckpt.model, CooperativeTVB) or ckpt.model.fusion_name != row.partition(":")[0]:
+                raise UserError(f"--coop {row}={path}: holds a {ckpt.kind} model"
                                 + (f" with {ckpt.model.fusion_name}" if isinstance(ckpt.model, CooperativeTVB) else ""))
-            coop.setdefault(name, []).append((str(path), ckpt.model))
+            coop.setdefault(row, []).append((str(path), ckpt.model))
     except CheckpointError as exc:
         raise UserError(str(exc)) from None
     if tvb.kind != "tvb" or (cvt is not None and cvt.kind != "cvt"):
@@ -465,9 +465,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="single-agent TVB: every agent's encoder and maps (default: the shipped one)")
     q.add_argument("--cvt", default=str(Path(__file__).resolve().parent / "weights" / "cvt.pt"),
                    help="CVT baseline for the no-fusion row, or 'none' (default: the shipped one)")
-    q.add_argument("--coop", action="append", metavar="NAME=CHECKPOINT",
-                   help="a cooperative TVB to score (repeat; several per NAME are averaged as seeds, "
-                        "the first is used for the byte sweep); default: every coperc/weights/coop-NAME.pt")
+    q.add_argument("--coop", action="append", metavar="NAME[:TAG]=CHECKPOINT",
+                   help="a cooperative TVB to score (repeat; several per row are averaged as seeds, the first "
+                        "is used for the byte sweep; NAME:TAG makes a row of its own, e.g. attfuse:augmented); "
+                        "default: every coperc/weights/coop-NAME.pt")
     q.add_argument("--samples", type=_positive, default=10, help="TVB candidates per frame (default 10)")
     q.add_argument("--latency-ms", type=float, default=100.0, help="latency of the degraded link (default 100)")
     q.add_argument("--loss", type=float, default=0.2, help="message loss of the degraded link (default 0.2)")

@@ -72,7 +72,8 @@ DEFAULT_CONDITIONS = (LinkCondition("perfect"), LinkCondition("100 ms, 20 % loss
 class BenchModels:
     """What is scored: the single-agent TVB (its encoder gives every agent's features, its maps
     feed map fusion), the CVT baseline (None: its row is left out) and the cooperative TVBs,
-    name -> one or more (label, model)."""
+    row -> one or more (label, model). A row is the fusion's name, or "name:tag" for a variant
+    (e.g. "attfuse:augmented", trained another way)."""
 
     tvb: TVB
     cvt: CVT | None
@@ -227,8 +228,15 @@ ROW_TITLES = {"cvt": "No fusion (CVT)", "ego": "No fusion (TVB)", "mean": "Map f
               "baf": "TVB-BAF across vehicles"}
 
 
-def _order(name: str) -> int:
-    return ROW_ORDER.index(name) if name in ROW_ORDER else len(ROW_ORDER)
+def _order(row: str) -> tuple[int, str]:
+    name = row.partition(":")[0]
+    return (ROW_ORDER.index(name) if name in ROW_ORDER else len(ROW_ORDER), row)
+
+
+def _title(row: str) -> str:
+    name, _, tag = row.partition(":")
+    title = ROW_TITLES.get(name, name)
+    return f"{title} ({tag})" if tag else title
 
 
 def format_markdown(result: dict[str, Any]) -> str:
@@ -252,7 +260,7 @@ def format_markdown(result: dict[str, Any]) -> str:
                 cells.append("—" if v is None else f"{v:.3f}" + (f" ± {s:.3f}" if r["checkpoints"] > 1 else ""))
             mean = _mean(r)
             gain = "" if base is None or r is base else f"{mean - _mean(base):+.3f}"
-            lines.append(f"| {ROW_TITLES.get(r['strategy'], r['strategy'])} | {r['checkpoints']} | "
+            lines.append(f"| {_title(r['strategy'])} | {r['checkpoints']} | "
                          + " | ".join(cells) + f" | {mean:.3f} | {gain} |")
         lines.append("")
     first = meta["conditions"][0]["name"]
@@ -267,7 +275,7 @@ def format_markdown(result: dict[str, Any]) -> str:
         for b in budgets:
             r = next((r for r in sweep if r["strategy"] == name and r["budget_bytes"] == b), None)
             cells.append("" if r is None else f"{_mean(r):.3f} ({_bytes(r['bytes_per_message'])})")
-        lines.append(f"| {ROW_TITLES.get(name, name)} | " + " | ".join(cells) + " |")
+        lines.append(f"| {_title(name)} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
 
@@ -299,7 +307,7 @@ def plot_bytes(result: dict[str, Any], out_png: str | Path) -> None:
             pts = sorted((r["bytes_per_message"], r["iou_opv2v"][cls] or 0.0) for r in sweep
                          if r["strategy"] == name and r["bytes_per_message"])
             if pts:
-                ax.plot(*zip(*pts), marker="o", ms=3, label=ROW_TITLES.get(name, name),
+                ax.plot(*zip(*pts), marker="o", ms=3, label=_title(name),
                         ls="--" if name in ("mean", "max", "attention", "baf") else "-")
         if base is not None and base["iou_opv2v"][cls] is not None:
             ax.axhline(base["iou_opv2v"][cls], color="k", lw=0.8, ls=":", label="no fusion (TVB)")
