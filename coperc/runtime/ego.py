@@ -17,6 +17,7 @@ arrived of the features.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import time
 from collections import Counter
@@ -38,6 +39,11 @@ from coperc.sim.bev import bev_ground_truth
 from coperc.sim.world import WorldFrame
 
 MAX_AGE_S = 1.0  # older messages are not fused: a second-old map is more wrong than useful
+
+
+def _digest(array: np.ndarray) -> bytes:
+    """A short hash of an array's values (with its shape), to recognise the same payload."""
+    return hashlib.blake2b(np.ascontiguousarray(array).tobytes() + str(array.shape).encode(), digest_size=16).digest()
 
 
 @dataclass(frozen=True)
@@ -159,7 +165,9 @@ class EgoNode:
                 self._transmit(setting, kind, frame, ego_cav, ego, received)
                 arrived_by_kind[kind] = []
                 for sender, newest in self._newest_arrived(setting, kind, ego_cav, frame.time, deadline):
-                    key = (kind, sender, id(newest.message), newest.pose)
+                    # Keyed by content: lossless codecs at several levels (float32, float32+zlib)
+                    # decode to the same array, and those settings then fuse once.
+                    key = (kind, sender, newest.message.capture_time, newest.pose, _digest(newest.message.array))
                     if key not in placed:
                         array, pose = torch.from_numpy(newest.message.array), pose_matrix(*newest.pose)
                         placed[key] = (AgentFeatures(array, world_to_ego @ pose) if kind == "features"
