@@ -156,11 +156,11 @@ class EgoNode:
         world_to_ego = invert(ego_pose)
         placed: dict[tuple, AgentMaps | AgentFeatures] = {}
         out: dict[str, dict[str, np.ndarray]] = {}
-        fused_by_inputs: dict[tuple, dict[str, np.ndarray]] = {}
+        fused_by_inputs: dict[tuple, np.ndarray] = {}
         fuse_s = 0.0
         for setting in self.settings:
             arrived_by_kind: dict[str, list] = {}
-            used = []
+            used: dict[str, list] = {kind: [] for kind in self.kinds}
             for kind in self.kinds:
                 self._transmit(setting, kind, frame, ego_cav, ego, received)
                 arrived_by_kind[kind] = []
@@ -173,15 +173,19 @@ class EgoNode:
                         placed[key] = (AgentFeatures(array, world_to_ego @ pose) if kind == "features"
                                        else AgentMaps.from_message(array, pose, ego_pose, self.grid))
                     arrived_by_kind[kind].append(placed[key])
-                    used.append(key)
+                    used[kind].append(key)
             t1 = time.perf_counter()
-            # Settings that deliver the same messages (e.g. every lossless, on-time link) fuse once.
-            signature = tuple(sorted(used))
-            if signature not in fused_by_inputs:
-                inputs = FusionInput(agents=arrived_by_kind[self.map_kind],
-                                     features=own + arrived_by_kind.get("features", []), **inputs_base)
-                fused_by_inputs[signature] = {s.name: s.fuse(inputs).numpy() for s in self.strategies}
-            out[setting.id] = fused_by_inputs[signature]
+            inputs = FusionInput(agents=arrived_by_kind[self.map_kind],
+                                 features=own + arrived_by_kind.get("features", []), **inputs_base)
+            out[setting.id] = {}
+            for strategy in self.strategies:
+                # Settings that deliver a strategy the same payloads (e.g. every lossless, on-time
+                # link) fuse it once; a strategy depends on its own payload kind only.
+                kind = "features" if strategy.name in FEATURE_LEVEL else self.map_kind
+                signature = (strategy.name, tuple(sorted(used[kind])))
+                if signature not in fused_by_inputs:
+                    fused_by_inputs[signature] = strategy.fuse(inputs).numpy()
+                out[setting.id][strategy.name] = fused_by_inputs[signature]
             for name, fused in out[setting.id].items():
                 self.scores[(setting.id, name)].add(fused, target)
             fuse_s += time.perf_counter() - t1
