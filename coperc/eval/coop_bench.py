@@ -198,7 +198,8 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
 
 
 def _rows(scores: dict[tuple[str, str, str], IoUAccumulator], sent: _Sent, models: BenchModels) -> list[dict]:
-    """One row per (condition, budget, strategy): IoU averaged over the strategy's checkpoints."""
+    """One row per (condition, budget, strategy): IoU averaged over the strategy's checkpoints
+    (in the order given: the first is the one the byte sweep uses)."""
     grouped: dict[tuple[str, str, str], list[IoUAccumulator]] = defaultdict(list)
     for (condition, budget, key), acc in scores.items():
         grouped[(condition, budget, key.split("@")[0])].append(acc)
@@ -215,6 +216,8 @@ def _rows(scores: dict[tuple[str, str, str], IoUAccumulator], sent: _Sent, model
             "iou_opv2v": {c: finite_or_none(v) for c, v in zip(CLASS_NAMES, opv2v.mean(axis=0))},
             "iou_opv2v_std": {c: finite_or_none(v) for c, v in zip(CLASS_NAMES, opv2v.std(axis=0))},
             "iou_cvt": {c: finite_or_none(v) for c, v in zip(CLASS_NAMES, cvt.mean(axis=0))},
+            # the first checkpoint alone: what the byte sweep (first checkpoints only) compares with
+            "iou_opv2v_first": {c: finite_or_none(v) for c, v in zip(CLASS_NAMES, opv2v[0])},
             "bytes_per_message": float(np.mean(wire)) if wire else None,
             "messages_sent": float(np.mean([b > 0 for b in wire])) if wire else None,
         })
@@ -267,21 +270,22 @@ def format_markdown(result: dict[str, Any]) -> str:
     sweep = [r for r in rows if r["condition"] == first and r["payload"]]
     budgets = sorted({r["budget_bytes"] for r in sweep}, key=lambda b: math.inf if b is None else b, reverse=True)
     names = sorted({r["strategy"] for r in sweep}, key=_order)
-    lines += [f"#### Mean IoU against the byte budget per message ({first} link; bytes actually sent in brackets)", "",
+    lines += [f"#### Mean IoU against the byte budget per message ({first} link, the first checkpoint of each "
+              f"strategy; bytes actually sent in brackets)", "",
               "| strategy | " + " | ".join(_budget_label(b) for b in budgets) + " |",
               "|---|" + "---:|" * len(budgets)]
     for name in names:
         cells = []
         for b in budgets:
             r = next((r for r in sweep if r["strategy"] == name and r["budget_bytes"] == b), None)
-            cells.append("" if r is None else f"{_mean(r):.3f} ({_bytes(r['bytes_per_message'])})")
+            cells.append("" if r is None else f"{_mean(r, 'iou_opv2v_first'):.3f} ({_bytes(r['bytes_per_message'])})")
         lines.append(f"| {_title(name)} | " + " | ".join(cells) + " |")
     lines.append("")
     return "\n".join(lines)
 
 
-def _mean(row: dict[str, Any]) -> float:
-    values = [v for v in row["iou_opv2v"].values() if v is not None]
+def _mean(row: dict[str, Any], key: str = "iou_opv2v") -> float:
+    values = [v for v in row[key].values() if v is not None]
     return float(np.mean(values)) if values else float("nan")
 
 
@@ -299,12 +303,12 @@ def plot_bytes(result: dict[str, Any], out_png: str | Path) -> None:
     rows = result["rows"]
     first = result["meta"]["conditions"][0]["name"]
     sweep = [r for r in rows if r["condition"] == first]
-    fig = Figure(figsize=(12, 3.6))
+    fig = Figure(figsize=(14, 3.6))
     axes = fig.subplots(1, len(CLASS_NAMES))
     base = next((r for r in sweep if r["strategy"] == "ego" and r["budget_bytes"] is None), None)
     for ax, cls in zip(axes, CLASS_NAMES):
         for name in sorted({r["strategy"] for r in sweep if r["payload"]}, key=_order):
-            pts = sorted((r["bytes_per_message"], r["iou_opv2v"][cls] or 0.0) for r in sweep
+            pts = sorted((r["bytes_per_message"], r["iou_opv2v_first"][cls] or 0.0) for r in sweep
                          if r["strategy"] == name and r["bytes_per_message"])
             if pts:
                 ax.plot(*zip(*pts), marker="o", ms=3, label=_title(name),
@@ -312,6 +316,7 @@ def plot_bytes(result: dict[str, Any], out_png: str | Path) -> None:
         if base is not None and base["iou_opv2v"][cls] is not None:
             ax.axhline(base["iou_opv2v"][cls], color="k", lw=0.8, ls=":", label="no fusion (TVB)")
         ax.set_xscale("log"), ax.set_xlabel("bytes per message (log)"), ax.set_title(f"{cls} IoU")
-    axes[0].legend(fontsize=6)
-    fig.tight_layout()
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.tight_layout(rect=(0, 0, 0.84, 1))
+    fig.legend(handles, labels, loc="center right", fontsize=7, frameon=False)
     fig.savefig(out_png, dpi=110)
