@@ -264,7 +264,7 @@ def cmd_bench_coop(args: argparse.Namespace) -> int:
     from coperc.data.opv2v import DatasetError
     from coperc.eval.coop_bench import BenchModels, LinkCondition, format_markdown, plot_bytes, run_coop_bench
     from coperc.models.checkpoint import CheckpointError, load
-    from coperc.models.coop import CooperativeTVB
+    from coperc.models.coop import CooperativeTVB, shares_encoder
 
     if not 0.0 <= args.loss < 1.0 or args.latency_ms < 0:
         raise UserError(f"--loss must be in [0, 1) and --latency-ms >= 0, got {args.loss} and {args.latency_ms}")
@@ -283,6 +283,10 @@ def cmd_bench_coop(args: argparse.Namespace) -> int:
         raise UserError(str(exc)) from None
     if tvb.kind != "tvb" or (cvt is not None and cvt.kind != "cvt"):
         raise UserError(f"--tvb must hold a tvb model (got {tvb.kind}) and --cvt a cvt model")
+    for row, entries in coop.items():
+        for path, model in entries:
+            if not shares_encoder(model, tvb.model):
+                raise UserError(f"--coop {row}={path}: trained on another encoder's features than --tvb {args.tvb}'s")
     if not coop:
         print("coperc bench coop: no cooperative checkpoints (coperc/weights/coop-*.pt or --coop): "
               "map fusion only", file=sys.stderr)

@@ -89,3 +89,10 @@ def test_cli_errors_are_clear(tiny_data, models, tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["meta"]["checkpoints"]["coop"] == {"fcooper": [str(coop)]}
     assert "No fusion (CVT)" in capsys.readouterr().out
+
+    torch.manual_seed(5)   # a cooperative TVB over another encoder cannot read --tvb's features
+    stranger = CooperativeTVB.from_config(models.tvb.config, "attfuse")
+    save(tmp_path / "stranger.pt", stranger, stranger.config)
+    assert main(["bench", "coop", "--data", str(tiny_data), "--tvb", str(tvb), "--cvt", "none",
+                 "--coop", f"attfuse={tmp_path / 'stranger.pt'}"]) == 2
+    assert "trained on another encoder's features" in capsys.readouterr().err

@@ -119,6 +119,13 @@ class CooperativeTVB(nn.Module):
         return self.base.decode(fused, batch, samples, step, generator)
 
 
+def shares_encoder(model: CooperativeTVB, tvb: TVB) -> bool:
+    """Whether `model`'s encoder is `tvb`'s (same weights): then it can fuse the BEV features
+    that vehicles running `tvb` send."""
+    mine, theirs = model.base.encoder.state_dict(), tvb.encoder.state_dict()
+    return mine.keys() == theirs.keys() and all(torch.equal(mine[k], theirs[k]) for k in mine)
+
+
 def as_ego_alone(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """A single-agent batch (DESIGN.md tensors) as a group of one: an A = 1 axis, present, identity transform."""
     images = batch["images"]

@@ -20,13 +20,11 @@ from typing import Callable
 
 from coperc.comm.bus import Bus, BusConfig, free_port
 from coperc.config import Scenario
-import torch
-
 from coperc.fusion import FusionStrategy, build_strategies
 from coperc.fusion.feature_level import FeatureLevelFusion
 from coperc.models.baf import BevAttentionFusion
 from coperc.models.checkpoint import WEIGHTS_DIR, load
-from coperc.models.coop import CooperativeTVB
+from coperc.models.coop import CooperativeTVB, shares_encoder
 from coperc.models.tvb import TVB
 from coperc.runtime import protocol
 
@@ -64,7 +62,6 @@ def build_run_strategies(scenario: Scenario, tvb: TVB) -> list[FusionStrategy]:
     names = scenario.fusion.strategies
     coop = coop_checkpoints_of(scenario)
     maps = iter(build_strategies([n for n in names if n not in coop], tvb.fusion))
-    encoder = tvb.encoder.state_dict()
     out: list[FusionStrategy] = []
     for name in names:
         if name not in coop:
@@ -77,8 +74,7 @@ def build_run_strategies(scenario: Scenario, tvb: TVB) -> list[FusionStrategy]:
             held = f"{loaded.kind} ({model.fusion_name})" if isinstance(model, CooperativeTVB) else loaded.kind
             raise RunError(f"{path}: strategy {name!r} needs a coop_tvb checkpoint with fusion {name!r}, "
                            f"this one holds {held}")
-        theirs = model.base.encoder.state_dict()
-        if theirs.keys() != encoder.keys() or not all(torch.equal(theirs[k], encoder[k]) for k in encoder):
+        if not shares_encoder(model, tvb):
             raise RunError(f"{path}: strategy {name!r} was trained on the features of another encoder than the "
                            f"vehicles' TVB; train it over that checkpoint (coperc train --init-from ... "
                            f"--config configs/coop.yaml) or set model.checkpoint to its base")
