@@ -155,6 +155,7 @@ class EgoNode:
         deadline = frame.time + self.dt
         world_to_ego = invert(ego_pose)
         placed: dict[tuple, AgentMaps | AgentFeatures] = {}
+        digests: dict[int, bytes] = {}   # id(message) -> _digest: each message is hashed once
         out: dict[str, dict[str, np.ndarray]] = {}
         fused_by_inputs: dict[tuple, np.ndarray] = {}
         fuse_s = 0.0
@@ -167,7 +168,10 @@ class EgoNode:
                 for sender, newest in self._newest_arrived(setting, kind, ego_cav, frame.time, deadline):
                     # Keyed by content: lossless codecs at several levels (float32, float32+zlib)
                     # decode to the same array, and those settings then fuse once.
-                    key = (kind, sender, newest.message.capture_time, newest.pose, _digest(newest.message.array))
+                    msg = newest.message
+                    if id(msg) not in digests:
+                        digests[id(msg)] = _digest(msg.array)
+                    key = (kind, sender, msg.capture_time, newest.pose, digests[id(msg)])
                     if key not in placed:
                         array, pose = torch.from_numpy(newest.message.array), pose_matrix(*newest.pose)
                         placed[key] = (AgentFeatures(array, world_to_ego @ pose) if kind == "features"
@@ -181,8 +185,7 @@ class EgoNode:
             for strategy in self.strategies:
                 # Settings that deliver a strategy the same payloads (e.g. every lossless, on-time
                 # link) fuse it once; a strategy depends on its own payload kind only.
-                kind = "features" if strategy.name in FEATURE_LEVEL else self.map_kind
-                signature = (strategy.name, tuple(sorted(used[kind])))
+                signature = (strategy.name, tuple(sorted(used[self._payload_of(strategy)])))
                 if signature not in fused_by_inputs:
                     fused_by_inputs[signature] = strategy.fuse(inputs).numpy()
                 out[setting.id][strategy.name] = fused_by_inputs[signature]
@@ -192,6 +195,10 @@ class EgoNode:
         self.timing_ms["fuse_ms"] += 1e3 * fuse_s
         self.timing_ms["score_ms"] += 1e3 * (time.perf_counter() - t0 - fuse_s)
         return target, out
+
+    def _payload_of(self, strategy: FusionStrategy) -> str:
+        """The payload kind a strategy fuses: features for feature-level ones, else the map kind."""
+        return "features" if strategy.name in FEATURE_LEVEL else self.map_kind
 
     def _newest_arrived(self, setting: LinkSetting, kind: str, ego_cav: int, now: float, deadline: float):
         """(sender, its newest message arrived by `deadline`) for every peer of `ego_cav` with one
@@ -238,7 +245,7 @@ class EgoNode:
         rows = []
         for setting in self.settings:
             for strategy in self.strategies:
-                kind = "features" if strategy.name in FEATURE_LEVEL else self.map_kind
+                kind = self._payload_of(strategy)
                 stats = self.links[(setting.id, kind)]
                 acc = self.scores[(setting.id, strategy.name)]
                 opv2v, cvt = acc.opv2v(), acc.cvt()
