@@ -91,9 +91,6 @@ class _Sent:
         self.bytes: dict[tuple[str, int | None], list[int]] = defaultdict(list)
 
     def __call__(self, array: np.ndarray, kind: PayloadKind, budget: int | None) -> np.ndarray | None:
-        if budget is None:   # unlimited: float32, nothing lost (the codecs' own round trip is tested)
-            self.bytes[(kind.name.lower(), budget)].append(array.size * 4 + 96)
-            return array
         decision = choose_representation(array, kind, budget)
         self.bytes[(kind.name.lower(), budget)].append(decision.wire_bytes)
         if not decision.sent:
@@ -112,11 +109,12 @@ def _decode(tvb: TVB, features: torch.Tensor, samples: int, seed: int) -> tuple[
     return torch.sigmoid(out["candidates"][0]), torch.sigmoid(out["fused"][0])
 
 
-def _own_maps(tvb: TVB, groups: GroupsInMemory, samples: int, seed: int) -> torch.Tensor:
-    """Every pooled CAV sample's TVB fused probabilities (P, 3, H, W), from the cached features."""
-    pool = range(len(groups.features))
-    return torch.stack([_decode(tvb, groups.features[p], samples, _latent_seed(seed, p))[1]
-                        for p in progress(pool, len(pool), "TVB per CAV", unit="samples")])
+def _peer_maps(tvb: TVB, groups: GroupsInMemory, samples: int, seed: int) -> dict[int, torch.Tensor]:
+    """The TVB fused probabilities (3, H, W) of every pooled CAV sample some group has as a peer,
+    from the cached features (egos are decoded where their candidates are needed too)."""
+    pool = groups.slots[:, 1:][groups.present[:, 1:]].unique().tolist()
+    return {p: _decode(tvb, groups.features[p], samples, _latent_seed(seed, p))[1]
+            for p in progress(pool, len(pool), "TVB per peer", unit="samples")}
 
 
 def _peer_delay(latency_ms: float, frame_rate: float) -> int:
@@ -141,6 +139,14 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
     sent = _Sent()
     meta: dict[str, Any] = {"data": str(data), "split": split, "samples": samples, "seed": seed,
                             "conditions": [], "budgets": [_budget_label(b) for b in budgets]}
+    # (score key, strategy): every checkpoint at unlimited bandwidth, the first of each row in the sweep
+    every: list[tuple[str, FusionStrategy]] = [(s.name, s) for s in map_strategies]
+    first_only = list(every)
+    for row, entries in models.coop.items():
+        for i, (label, model) in enumerate(entries):
+            every.append((f"{row}@{label}", FeatureLevelFusion(model, samples, row)))
+            if i == 0:
+                first_only.append(every[-1])
     started = time.perf_counter()
     for c_index, condition in enumerate(conditions):
         delay = _peer_delay(condition.latency_ms, frame_rate)
@@ -149,7 +155,7 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
         if condition.loss > 0:
             groups = groups.drop_peers(condition.loss, torch.Generator().manual_seed(seed + 7919 * (c_index + 1)))
         groups.cache_features(tvb.encoder)
-        own = _own_maps(tvb, groups, samples, seed)
+        peer_maps = _peer_maps(tvb, groups, samples, seed)
         peers = groups.present[:, 1:]
         ages = groups.age[:, 1:][peers].double() * 1e3 / frame_rate
         meta["conditions"].append({
@@ -157,8 +163,6 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
             "groups": len(groups), "peers_per_group": float(peers.sum(dim=1).double().mean()),
             "peer_age_ms": float(ages.mean()) if ages.numel() else 0.0})
         sweep = budgets if c_index == 0 else (None,)
-        feature_models = [(name, label, FeatureLevelFusion(model, samples, name))
-                          for name, entries in models.coop.items() for label, model in entries]
         for g in progress(range(len(groups)), len(groups), f"bench {condition.name}", unit="groups"):
             slots = groups.slots[g][groups.present[g]].tolist()
             to_ego = groups.agent_to_ego[g][:len(slots)]
@@ -169,29 +173,22 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
                                   "intrinsics": groups.intrinsics[ego:ego + 1],
                                   "cam_to_ego": groups.cam_to_ego[ego:ego + 1]})
                 scores[(condition.name, "unlimited", "cvt")].add(torch.sigmoid(out["fused"][0]).numpy(), target)
-            # the ego's candidates (for BAF across vehicles), drawn as its map in `own` was
-            ego_candidates = _decode(tvb, groups.features[slots[0]], samples, _latent_seed(seed, slots[0]))[0]
+            # the ego's candidates (for BAF across vehicles) and map, drawn as a peer's map would be
+            ego_candidates, ego_fused = _decode(tvb, groups.features[slots[0]], samples, _latent_seed(seed, slots[0]))
             for budget in sweep:
                 agents, features = [], [AgentFeatures(groups.features[slots[0]], torch.eye(4))]
                 for k, p in enumerate(slots[1:], start=1):
-                    got = sent(own[p].numpy(), PayloadKind.CONFIDENCE, budget)
+                    got = sent(peer_maps[p].numpy(), PayloadKind.CONFIDENCE, budget)
                     if got is not None:
                         warped, valid = warp(torch.from_numpy(np.ascontiguousarray(got)), to_ego[k], grid)
                         agents.append(AgentMaps(warped, valid))
                     got = sent(groups.features[p].numpy(), PayloadKind.FEATURES, budget)
                     if got is not None:
                         features.append(AgentFeatures(torch.from_numpy(np.ascontiguousarray(got)), to_ego[k]))
-                inputs = FusionInput(ego=ego_candidates, ego_fused=own[slots[0]], agents=agents,
+                inputs = FusionInput(ego=ego_candidates, ego_fused=ego_fused, agents=agents,
                                      features=features, seed=_latent_seed(seed, slots[0]))
                 label = _budget_label(budget)
-                strategies: list[tuple[str, FusionStrategy]] = [(s.name, s) for s in map_strategies]
-                seen: set[str] = set()
-                for name, ckpt, strategy in feature_models:
-                    if budget is not None and name in seen:   # the sweep: first checkpoint of each
-                        continue
-                    seen.add(name)
-                    strategies.append((f"{name}@{ckpt}", strategy))
-                for key, strategy in strategies:
+                for key, strategy in (every if budget is None else first_only):
                     scores[(condition.name, label, key)].add(strategy.fuse(inputs).numpy(), target)
     meta["wall_s"] = time.perf_counter() - started
     return {"meta": meta, "rows": _rows(scores, sent, models)}
