@@ -229,11 +229,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def _coop_checkpoints(specs: list[str] | None) -> list[tuple[str, Path]]:
     """(row, path) of --coop NAME[:TAG]=PATH values, or of every shipped coop-<name>.pt."""
     from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS
-    from coperc.models.checkpoint import WEIGHTS_DIR
+    from coperc.models.checkpoint import shipped_coop_checkpoint
 
     if not specs:
-        return [(name, WEIGHTS_DIR / f"coop-{name}.pt") for name in KNOWN_FEATURE_FUSIONS
-                if (WEIGHTS_DIR / f"coop-{name}.pt").is_file()]
+        return [(name, shipped_coop_checkpoint(name)) for name in KNOWN_FEATURE_FUSIONS
+                if shipped_coop_checkpoint(name).is_file()]
     out = []
     for spec in specs:
         row, sep, path = spec.partition("=")
@@ -262,13 +262,16 @@ def cmd_bench_coop(args: argparse.Namespace) -> int:
     import torch
 
     from coperc.data.opv2v import DatasetError
-    from coperc.eval.coop_bench import BenchModels, LinkCondition, format_markdown, plot_bytes, run_coop_bench
-    from coperc.models.checkpoint import CheckpointError, load
+    from coperc.eval.coop_bench import (DEFAULT_BUDGETS, BenchModels, LinkCondition, format_markdown, plot_bytes,
+                                        run_coop_bench)
+    from coperc.models.checkpoint import WEIGHTS_DIR, CheckpointError, load
     from coperc.models.coop import CooperativeTVB, shares_encoder
 
     if not 0.0 <= args.loss < 1.0 or args.latency_ms < 0:
         raise UserError(f"--loss must be in [0, 1) and --latency-ms >= 0, got {args.loss} and {args.latency_ms}")
     torch.set_num_threads(args.threads)
+    args.tvb = args.tvb or str(WEIGHTS_DIR / "tvb.pt")
+    args.cvt = args.cvt or str(WEIGHTS_DIR / "cvt.pt")
     coop: dict[str, list] = {}
     try:
         tvb = load(args.tvb)
@@ -292,7 +295,7 @@ def cmd_bench_coop(args: argparse.Namespace) -> int:
               "map fusion only", file=sys.stderr)
     conditions = [LinkCondition("perfect"),
                   LinkCondition(f"{args.latency_ms:g} ms, {100 * args.loss:g} % loss", args.latency_ms, args.loss)]
-    budgets = [None] + sorted(set(args.budgets), reverse=True)
+    budgets = DEFAULT_BUDGETS if args.budgets is None else [None] + sorted(set(args.budgets), reverse=True)
     try:
         result = run_coop_bench(args.data, BenchModels(tvb.model, None if cvt is None else cvt.model, coop),
                                 split=args.split, samples=args.samples, budgets=budgets, conditions=conditions,
@@ -465,9 +468,9 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--data", required=True, help="OPV2V-layout dataset root (coperc dataset; stride 1 makes "
                                                  "the latency exact)")
     q.add_argument("--split", default="test", choices=("train", "validate", "test"), help="split (default test)")
-    q.add_argument("--tvb", default=str(Path(__file__).resolve().parent / "weights" / "tvb.pt"),
+    q.add_argument("--tvb", default=None,
                    help="single-agent TVB: every agent's encoder and maps (default: the shipped one)")
-    q.add_argument("--cvt", default=str(Path(__file__).resolve().parent / "weights" / "cvt.pt"),
+    q.add_argument("--cvt", default=None,
                    help="CVT baseline for the no-fusion row, or 'none' (default: the shipped one)")
     q.add_argument("--coop", action="append", metavar="NAME[:TAG]=CHECKPOINT",
                    help="a cooperative TVB to score (repeat; several per row are averaged as seeds, the first "
@@ -476,7 +479,7 @@ def build_parser() -> argparse.ArgumentParser:
     q.add_argument("--samples", type=_positive, default=10, help="TVB candidates per frame (default 10)")
     q.add_argument("--latency-ms", type=float, default=100.0, help="latency of the degraded link (default 100)")
     q.add_argument("--loss", type=float, default=0.2, help="message loss of the degraded link (default 0.2)")
-    q.add_argument("--budgets", type=_positive, nargs="*", default=[100_000, 30_000, 10_000, 3_000, 1_000],
+    q.add_argument("--budgets", type=_positive, nargs="*", default=None,
                    metavar="BYTES", help="byte budgets per message for the sweep, besides unlimited "
                                          "(default 100000 30000 10000 3000 1000)")
     q.add_argument("--limit", type=_positive, default=None, help="score only the first N groups")

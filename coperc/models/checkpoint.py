@@ -39,6 +39,11 @@ Model = TVB | CVT | CooperativeTVB
 MODELS: dict[str, type[TVB] | type[CVT] | type[CooperativeTVB]] = {
     "tvb": TVB, "cvt": CVT, "coop_tvb": CooperativeTVB}
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"   # the shipped checkpoints (docs/model-card.md)
+def shipped_coop_checkpoint(fusion: str) -> Path:
+    """Where the shipped cooperative TVB of a feature fusion lives: coperc/weights/coop-<fusion>.pt."""
+    return WEIGHTS_DIR / f"coop-{fusion}.pt"
+
+
 TVB_PARTS = ("encoder", "prior", "posterior", "flow", "decoder", "head", "fusion")
 
 
@@ -123,7 +128,7 @@ def save(path: str | Path, model: Model, config: ModelConfig, extra: dict[str, A
 
 
 def _check_fit(path: Path, model: nn.Module, state: dict[str, torch.Tensor], skip: tuple[str, ...] = ()) -> None:
-    expected = {k: v for k, v in model.state_dict().items() if not k.startswith(skip)} if skip else model.state_dict()
+    expected = {k: v for k, v in model.state_dict().items() if not k.startswith(skip)}
     problems = []
     missing = sorted(set(expected) - set(state))
     unexpected = sorted(set(state) - set(expected))
@@ -164,14 +169,12 @@ def load(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoi
     except (TypeError, ValueError) as err:
         where = " (extra['fusion'])" if data["kind"] == CooperativeTVB.kind else ""
         raise CheckpointError(f"{path}: cannot rebuild its {data['kind']!r} model{where}: {err}") from err
+    frozen: tuple[str, ...] = ()   # state-dict prefixes of the parts that come from the base
     if "base" in extra:
         _load_frozen_parts(path, model, extra["base"], map_location)
-        prefixes = tuple(_part_prefix(model, part) for part in extra["base"]["parts"])
-        _check_fit(path, model, data["state_dict"], prefixes)
-        model.load_state_dict(data["state_dict"], strict=False)
-    else:
-        _check_fit(path, model, data["state_dict"])
-        model.load_state_dict(data["state_dict"])
+        frozen = tuple(_part_prefix(model, part) for part in extra["base"]["parts"])
+    _check_fit(path, model, data["state_dict"], frozen)
+    model.load_state_dict(data["state_dict"], strict=not frozen)
     return Checkpoint(model.eval(), config, data["kind"], extra)
 
 
@@ -185,9 +188,10 @@ def _load_frozen_parts(path: Path, model: nn.Module, base: Any, map_location: st
     if found is None:
         raise CheckpointError(f"{path}: its frozen parts {base['parts']} come from {base['path']} "
                               f"(relative to {path.parent}), which is not there, nor beside it")
-    if file_sha256(found) != base["sha256"]:
+    sha256 = file_sha256(found)
+    if sha256 != base["sha256"]:
         raise CheckpointError(f"{path}: its frozen parts come from {found}, but that file has changed since "
-                              f"(sha256 {file_sha256(found)[:12]}..., expected {base['sha256'][:12]}...); "
+                              f"(sha256 {sha256[:12]}..., expected {base['sha256'][:12]}...); "
                               f"restore it or retrain")
     source = load(found, map_location).model
     for part in base["parts"]:

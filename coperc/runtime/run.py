@@ -23,7 +23,7 @@ from coperc.config import Scenario
 from coperc.fusion import FusionStrategy, build_strategies
 from coperc.fusion.feature_level import FeatureLevelFusion
 from coperc.models.baf import BevAttentionFusion
-from coperc.models.checkpoint import WEIGHTS_DIR, load
+from coperc.models.checkpoint import WEIGHTS_DIR, load, shipped_coop_checkpoint
 from coperc.models.coop import CooperativeTVB, shares_encoder
 from coperc.models.tvb import TVB
 from coperc.runtime import protocol
@@ -51,7 +51,7 @@ def checkpoint_of(scenario: Scenario) -> Path:
 
 def coop_checkpoints_of(scenario: Scenario) -> dict[str, Path]:
     """The cooperative TVB checkpoint of each feature-level strategy the scenario lists."""
-    return {name: Path(getattr(scenario.model.coop, name) or WEIGHTS_DIR / f"coop-{name}.pt")
+    return {name: Path(getattr(scenario.model.coop, name) or shipped_coop_checkpoint(name))
             for name in scenario.fusion.feature_level}
 
 
