@@ -19,6 +19,7 @@ raises `DatasetError` naming it; with `on_error="skip"` the sample is skipped, c
 
 from __future__ import annotations
 
+import bisect
 import math
 import os
 import re
@@ -495,9 +496,9 @@ class Opv2vDataset(Dataset):
         itself: what its message shows when the link takes that long (None: none so old)."""
         if delay <= 0:
             return peer
-        newest = int(peer.timestamp) - delay
-        older = [k for k in self.tracks[(peer.scenario, peer.cav_id)] if int(k.timestamp) <= newest]
-        return older[-1] if older else None
+        track = self.tracks[(peer.scenario, peer.cav_id)]
+        at = bisect.bisect_right(track, int(peer.timestamp) - delay, key=lambda k: int(k.timestamp))
+        return track[at - 1] if at else None
 
     def group(self, ego: SampleKey, peer_delay: int = 0) -> dict[str, Any]:
         """The ego and the other CAVs of its scenario at its timestamp, padded to `max_agents`.
