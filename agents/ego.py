@@ -126,7 +126,7 @@ class Inbox:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    protocol.limit_threads(args.threads)
+    protocol.set_up_model_process(args.threads)
     started = time.time()
     scn = load_scenario(args.scenario)
     if args.seed is not None:

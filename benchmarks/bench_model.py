@@ -1,6 +1,6 @@
 """CPU inference latency and parameter counts of TVB (K x N) against the CVT baseline.
 
-    python benchmarks/bench_model.py [--repeats R] [--threads T] [--json FILE]
+    python benchmarks/bench_model.py [--repeats R] [--threads T] [--json FILE] [--default-allocator]
 
 Eval mode, torch.inference_mode, batch 1, default 'tvb' and 'cvt' presets (4 cameras of 96x128,
 BEV 128x128). Reports TVB(K=4, N=30) / CVT (target <= 1.25), N=30 / N=1 (<= 1.15) and
@@ -22,8 +22,11 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--default-allocator", action="store_true",
+                        help="leave the C library's allocator as it is (coperc keeps freed memory: coperc/allocator.py)")
     args = parser.parse_args()
-    result = bench_model(repeats=args.repeats, warmup=args.warmup, threads=args.threads)
+    result = bench_model(repeats=args.repeats, warmup=args.warmup, threads=args.threads,
+                         keep_memory=not args.default_allocator)
     print(format_table(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

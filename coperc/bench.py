@@ -21,6 +21,7 @@ from typing import Any
 
 import torch
 
+from coperc.allocator import keep_freed_memory
 from coperc.models.checkpoint import build_model
 from coperc.models.config import PRESETS
 
@@ -48,15 +49,18 @@ def _batch(cameras: int, height: int, width: int, scenario: str | Path | None) -
 def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[int] = (1, 10, 30, 50, 100),
                 repeats: int = 15, warmup: int = 3, threads: int | None = None, cameras: int = 4,
                 image_hw: tuple[int, int] = (96, 128), scenario: str | Path | None = None,
-                seed: int = 0) -> dict[str, Any]:
+                seed: int = 0, keep_memory: bool = True) -> dict[str, Any]:
     """Median CPU latency (ms) and parameter counts of CVT and TVB over K x N, plus the target ratios.
 
     TVB at flow_steps K is timed at every N in `samples`; since K does not change the inference
     work, the full K x N grid is timed only at the reference K (4, or the first given) and every
-    other K at N = 30 (or the first N given). Returns a JSON-ready dict.
+    other K at N = 30 (or the first N given). keep_memory: first keep freed memory in the
+    process (`coperc.allocator`), as every coperc command and agent does; False measures glibc's
+    default only if nothing in this process has kept it already. Returns a JSON-ready dict.
     """
     if threads is not None:
         torch.set_num_threads(threads)
+    memory_kept = keep_freed_memory() if keep_memory else False
     torch.manual_seed(seed)
     batch = _batch(cameras, *image_hw, scenario)
     models = {"cvt": build_model("cvt", PRESETS["cvt"]).eval()}
@@ -95,7 +99,8 @@ def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[i
                     "torch": torch.__version__, "threads": torch.get_num_threads()},
         "setup": {"batch": 1, "cameras": cameras, "image_hw": list(image_hw),
                   "bev_hw": [PRESETS["tvb"].bev_height, PRESETS["tvb"].bev_width],
-                  "repeats": repeats, "warmup": warmup, "reference": {"flow_steps": ref_k, "samples": ref_n}},
+                  "repeats": repeats, "warmup": warmup, "reference": {"flow_steps": ref_k, "samples": ref_n},
+                  "freed_memory_kept": memory_kept},
         "latency_ms": latency, "params": params, "ratios": ratios,
         "targets": {k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},
         "note": "at inference z is drawn from the prior and the flow does not run: K changes parameters only",
@@ -114,4 +119,6 @@ def format_table(result: dict[str, Any]) -> str:
         met = "" if target is None else f"  (target <= {target['max']}: {'met' if target['met'] else 'MISSED'})"
         lines.append(f"{key:<18}{value:>8.3f}{met}")
     lines.append(result["note"])
+    kept = result["setup"]["freed_memory_kept"]
+    lines.append("allocator: freed memory kept (coperc.allocator)" if kept else "allocator: the C library's default")
     return "\n".join(lines)

@@ -11,6 +11,8 @@ import signal
 import sys
 from pathlib import Path
 
+from coperc.allocator import keep_freed_memory
+
 # Dataset splits never share traffic with each other nor with `coperc run` (the scenario's seed).
 SPLIT_SEED_OFFSET = {"train": 10000, "validate": 11000, "test": 12000}
 
@@ -494,6 +496,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the `coperc` console script."""
     args = build_parser().parse_args(argv)
+    keep_freed_memory()  # every command runs models frame after frame or batch after batch
     try:
         return args.run(args)
     except UserError as exc:

@@ -108,8 +108,12 @@ def bus_config(args: argparse.Namespace) -> BusConfig:
     return dataclasses.replace(config, connect_timeout_s=STARTUP_TIMEOUT_S)
 
 
-def limit_threads(threads: int) -> None:
-    """Keep this process to `threads` CPU threads (several agents share a few cores)."""
+def set_up_model_process(threads: int) -> None:
+    """Keep this process to `threads` CPU threads (several agents share a few cores) and keep the
+    memory it frees for the next frame (`coperc.allocator`)."""
     import torch
 
+    from coperc.allocator import keep_freed_memory
+
     torch.set_num_threads(max(1, threads))
+    keep_freed_memory()
