@@ -13,7 +13,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # A TVB small enough to train for a few steps in a test, on the tiny dataset's 32x32 grid of 2 m.
 TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbone_widths": [8, 8, 16, 16],
-              "embed_dim": 16, "heads": 2, "query_stride": 4, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
+              "embed_dim": 16, "heads": 2, "latent_channels": [8, 8, 8], "decoder_channels": [8, 8],
               "head_channels": 8}
 
 

@@ -27,7 +27,7 @@ ROOT = Path(__file__).resolve().parents[1]
 IMAGE_HW = (48, 64)
 TINY = dataclasses.replace(
     PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0, backbone_widths=(8, 8, 16, 16),
-    embed_dim=16, heads=2, query_stride=4, decoder_channels=(8, 8), latent_channels=(8, 8, 8), head_channels=8, baf_hidden=8,
+    embed_dim=16, heads=2, decoder_channels=(8, 8), latent_channels=(8, 8, 8), head_channels=8, baf_hidden=8,
     samples=3, train_samples=2)
 FUSION_KW = {"attfuse": {"heads": 2}, "v2vnet": {"rounds": 2}}
 # peers a few metres and a fraction of a radian from the ego: their 64 m x 64 m views overlap its own

@@ -230,12 +230,11 @@ def test_masked_cells_are_not_background():
         out = strategy.fuse(inputs)
         assert torch.allclose(out[:, :, W // 2:], ego_only[:, :, W // 2:], atol=1e-6), strategy.name
         assert not torch.allclose(out[:, :, : W // 2], ego_only[:, :, : W // 2], atol=1e-3), strategy.name
-    # BAF: the same, except within 2 x (kernel // 2) cells of the view boundary (its spatial
-    # attention conv and its final conv each mix neighbours)
+    # BAF: the same, except within kernel // 2 cells of the view boundary (its final conv mixes neighbours)
     baf = CooperativeBAF(_baf())
     out = baf.fuse(inputs)
     alone = baf.fuse(FusionInput(ego))
-    margin = W // 2 + 2 * (3 // 2)
+    margin = W // 2 + 3 // 2
     assert torch.allclose(out[:, :, margin:], alone[:, :, margin:], atol=1e-5)
     assert not torch.allclose(out[:, :, : W // 2], alone[:, :, : W // 2], atol=1e-3)
 

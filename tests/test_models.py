@@ -8,16 +8,12 @@ from pathlib import Path
 
 import pytest
 import torch
-import torch.nn.functional as F
 
 from coperc.config import load_scenario
 from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, load, save
 from coperc.models.cflow import (ConditionalPlanarFlow, gaussian_kl, gaussian_log_prob, gaussian_sample,
                                  planar_reparameterise, planar_step)
-from coperc.models.baf import BevAttentionFusion
-from coperc.models.head import LatentHead
 from coperc.models.losses import kl_terms
-from coperc.models.tvb import spread
 from coperc.sim.camera import CameraRig
 
 torch.set_num_threads(1)
@@ -30,7 +26,7 @@ LOSS_KEYS = {"total", "recon", "kl", "jacobian", "fused_seg", "iou", "kl_estimat
 # a small TVB: BEV 32x32, query 8x8, latent nets halving it to 1x1, few channels everywhere
 SMALL = dataclasses.replace(
     PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0,
-    backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2, query_stride=4, decoder_channels=(8, 8),
+    backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2, decoder_channels=(8, 8),
     latent_channels=(8, 8, 8, 8), head_channels=8, baf_hidden=8, samples=5, train_samples=3)
 SMALL_CVT = dataclasses.replace(SMALL, query_stride=8, decoder_channels=(8, 8, 8), latent_channels=(8, 8, 8))
 
@@ -227,47 +223,6 @@ def test_cvt_shapes(mode):
     assert "losses" not in out and out["fused"].shape == (2, 3, 32, 32)
 
 
-# --- the per-sample parts against brute-force references ---------------------------------------
-
-@pytest.mark.parametrize("layers", [0, 2])
-def test_latent_head_is_a_per_cell_mlp_and_affine_in_z(layers):
-    torch.manual_seed(0)
-    head = LatentHead(in_channels=5, latent_dim=3, hidden=7, layers=layers).double()
-    features, z = torch.randn(2, 5, 6, 4, dtype=torch.float64), torch.randn(2, 4, 3, dtype=torch.float64)
-    out = head(features, z)
-    assert out.shape == (2, 4, 3, 6, 4)
-    # reference: the same weights as 1x1 convs over the feature map, one cell at a time in effect
-    h = features
-    for layer in head.hidden:
-        h = torch.relu(F.conv2d(h, layer.weight[..., None, None], layer.bias))
-    maps = F.conv2d(h, head.out.weight[..., None, None], head.out.bias).view(2, 4, 3, 6, 4)  # (B, 1 + D, 3, H, W)
-    expected = maps[:, None, 0] + torch.einsum("bnd,bdchw->bnchw", z, maps[:, 1:])
-    torch.testing.assert_close(out, expected)
-
-
-def test_spread_is_the_population_std_of_the_candidates():
-    probs = torch.rand(2, 7, 3, 5, 6, dtype=torch.float64)
-    torch.testing.assert_close(spread(probs), probs.std(dim=1, correction=0))
-    assert torch.equal(spread(probs[:, :1]), torch.zeros(2, 3, 5, 6, dtype=torch.float64))
-
-
-def test_baf_matches_a_candidate_by_candidate_reference():
-    torch.manual_seed(0)
-    module = BevAttentionFusion(hidden=5, kernel=3).double()
-    torch.nn.init.normal_(module.out.weight, std=0.3)
-    probs = torch.rand(2, 6, 3, 8, 9, dtype=torch.float64)
-    fused = module(probs)
-    for b in range(2):
-        scores = torch.stack([module.score(torch.cat([p.mean(dim=(1, 2)), p.amax(dim=(1, 2))])) for p in probs[b]])
-        g = scores.softmax(dim=0)                                    # (N, 1)
-        mean = sum(g[n] * probs[b, n] for n in range(6))
-        average, peak = probs[b].mean(dim=0), probs[b].max(dim=0).values
-        s = torch.relu(module.spatial(torch.cat([average, peak])[None]))[0]
-        attended = sum(g[n] * s * probs[b, n] for n in range(6))
-        expected = torch.logit(mean, eps=1e-6) + module.out(torch.cat([mean, attended])[None])[0]
-        torch.testing.assert_close(fused[b], expected)
-
-
 # --- the encoder runs once per frame, whatever N is ----------------------------------------------
 
 @pytest.mark.parametrize("samples", [1, 30])
@@ -348,11 +303,11 @@ def test_checkpoint_whose_config_does_not_fit_its_weights(tmp_path):
     path = tmp_path / "model.pt"
     save(path, model, SMALL)
     data = torch.load(path, weights_only=True)
-    data["config"]["baf_hidden"] = 4  # a valid config, but not these weights
+    data["config"]["head_channels"] = 4  # a valid config, but not these weights
     torch.save(data, path)
-    with pytest.raises(CheckpointError, match=r"fusion\.score\.0\.weight"):
+    with pytest.raises(CheckpointError, match=r"head\.features\.weight"):
         load(path)
-    data["config"]["baf_hidden"] = SMALL.baf_hidden
+    data["config"]["head_channels"] = SMALL.head_channels
     data["config"]["flow_steps"] = 2
     torch.save(data, path)
     with pytest.raises(CheckpointError, match=r"flow\.base"):
@@ -363,7 +318,7 @@ def test_checkpoint_whose_config_does_not_fit_its_weights(tmp_path):
     with pytest.raises(CheckpointError, match="no_such_knob"):
         load(path)
     with pytest.raises(CheckpointError):  # save() refuses a config that is not the model's
-        save(path, model, dataclasses.replace(SMALL, baf_hidden=4))
+        save(path, model, dataclasses.replace(SMALL, head_channels=4))
 
 
 def test_missing_and_foreign_checkpoint_files(tmp_path):

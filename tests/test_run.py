@@ -43,7 +43,7 @@ def tiny_scenario(tmp_path: Path, cavs: int) -> Path:
     """The intersection with `cavs` CAVs, 64x48 cameras, a 32x32 grid of 2 m and a tiny TVB."""
     torch.manual_seed(0)
     config = dataclasses.replace(PRESETS["tvb"], bev_height=32, bev_width=32, bev_resolution=2.0,
-                                 backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2, query_stride=4,
+                                 backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2,
                                  latent_channels=(8, 8, 8), decoder_channels=(8, 8), head_channels=8)
     checkpoint = tmp_path / "tiny.pt"
     tvb = build_model("tvb", config).eval()

@@ -194,24 +194,26 @@ def masked_baf_logits(module: BevAttentionFusion, probs: torch.Tensor, valid: to
       candidates valid there. Where all are valid this is exactly g_n; elsewhere the valid
       candidates keep their relative weights (g_n / sum of the valid g_k): the BAF of the subset
       that sees the cell. A candidate's weight is exactly 0 where it is invalid;
-    - the spatial attention's average and max over the candidates are taken over the candidates
-      valid in each cell.
-    The two convs still mix neighbouring cells, so within 2 x (kernel // 2) cells of a peer's view
-    boundary the result may differ from ego-only even on the ego-only side. Returns logits (3, H, W).
+    - invalid cells are zeroed before the spatial-attention conv, as the conv's zero padding
+      treats the map's own edge, so a peer's view boundary acts like a map edge.
+    The final conv over [M, A] still mixes neighbouring cells, so within kernel // 2 cells of a
+    peer's view boundary the result may differ from ego-only even on the ego-only side.
+    Returns logits (3, H, W).
     """
-    valid = valid.to(device=probs.device, dtype=torch.bool)[:, None]                       # (N, 1, H, W)
-    filled = torch.where(valid, probs, 0.0)                                                # (N, 3, H, W)
-    count = valid.sum(dim=(2, 3)).clamp_min(1).to(probs.dtype)                             # (N, 1)
+    valid = valid.to(device=probs.device, dtype=torch.bool)
+    filled = torch.where(valid[:, None], probs, 0.0)                                       # (N, 3, H, W)
+    count = valid.sum(dim=(1, 2)).clamp_min(1).to(probs.dtype)[:, None]                   # (N, 1)
     mean_desc = filled.sum(dim=(2, 3)) / count
-    max_desc = torch.where(valid, probs, -torch.inf).amax(dim=(2, 3))
+    max_desc = torch.where(valid[:, None], probs, -torch.inf).amax(dim=(2, 3))
     max_desc = torch.where(torch.isfinite(max_desc), max_desc, 0.0)                         # an all-invalid candidate
     score = module.score(torch.cat([mean_desc, max_desc], dim=-1)).squeeze(-1)             # (N,)
-    weights = torch.where(valid, score[:, None, None, None], -torch.inf).softmax(dim=0)    # (N, 1, H, W)
-    mean = (weights * filled).sum(dim=0)                                                   # (3, H, W)
-    average = filled.sum(dim=0) / valid.sum(dim=0).clamp_min(1)
-    peak = filled.amax(dim=0)                                                              # probabilities are >= 0
-    attended = torch.relu(module.spatial(torch.cat([average, peak])[None]))[0] * mean
-    return torch.logit(mean, eps=_EPS) + module.out(torch.cat([mean, attended])[None])[0]
+    weights = torch.where(valid, score[:, None, None], -torch.inf).softmax(dim=0)[:, None]  # (N, 1, H, W)
+    pooled = torch.stack([filled.mean(dim=1), filled.amax(dim=1)], dim=1)                   # (N, 2, H, W)
+    spatial = torch.relu(module.spatial(pooled))                                            # (N, 1, H, W)
+    weighted = weights * filled
+    mean = weighted.sum(dim=0)
+    attended = (weighted * spatial).sum(dim=0)
+    return torch.logit(mean, eps=_EPS) + module.out(torch.cat([mean, attended], dim=0)[None])[0]
 
 
 class CooperativeBAF:

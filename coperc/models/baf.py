@@ -21,36 +21,29 @@ class BevAttentionFusion(nn.Module):
     1. (Eq. 11) Each candidate P_n is pooled to a descriptor (per-class mean and max over the map)
        and scored by a small MLP; a softmax over the candidates gives global weights g_n.
     2. (Eq. 12) The weighted mean of the confidence maps M = sum_n g_n P_n.
-    3. (Eq. 13) Spatial attention S = ReLU(conv([avg_n P_n, max_n P_n])): the candidates are the
-       channels that are average- and max-pooled, per class, so S sees in every cell how far the
-       most confident candidate stands above the average one. Applied to the g-weighted
-       candidates it gives A = sum_n g_n S P_n = S M.
+    3. (Eq. 13) Spatial attention S_n = ReLU(conv([mean_c P_n, max_c P_n])) from channel-wise
+       average and max pooling, applied to the candidates: A = sum_n g_n S_n P_n.
     4. A final conv over [M, A] adds a correction to logit(M). It starts at zero, so an untrained
        BAF is exactly the g-weighted mean and learns the spatial part from there.
-    Pooling over the candidates rather than over each candidate's classes makes the spatial part
-    run once per frame instead of once per candidate: per candidate only the pooling passes and
-    the weighted sum remain.
     """
 
     def __init__(self, hidden: int, kernel: int) -> None:
         super().__init__()
         self.score = nn.Sequential(nn.Linear(2 * NUM_CLASSES, hidden), nn.ReLU(), nn.Linear(hidden, 1))
-        self.spatial = nn.Conv2d(2 * NUM_CLASSES, NUM_CLASSES, kernel, padding=kernel // 2)
+        self.spatial = nn.Conv2d(2, 1, kernel, padding=kernel // 2)
         self.out = nn.Conv2d(2 * NUM_CLASSES, NUM_CLASSES, kernel, padding=kernel // 2)
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
     def forward(self, probs: torch.Tensor) -> torch.Tensor:
         """candidate probabilities (B, N, 3, H, W) -> fused logits (B, 3, H, W)."""
-        b, n, classes, height, width = probs.shape
-        cells = probs.flatten(3)                                                          # (B, N, 3, HW)
-        g = self.score(torch.cat([cells.mean(-1), cells.amax(-1)], dim=-1)).softmax(dim=1)  # (B, N, 1)
-        stack = probs.flatten(2)                                                          # (B, N, 3HW)
-        # the g-weighted mean and the plain average of the candidates in one pass over them
-        weights = torch.cat([g.transpose(1, 2), torch.full_like(g.transpose(1, 2), 1.0 / n)], dim=1)  # (B, 2, N)
-        mean, average = torch.bmm(weights, stack).view(b, 2, classes, height, width).unbind(1)
-        pooled = torch.cat([average, stack.amax(dim=1).view(b, classes, height, width)], dim=1)
-        attended = torch.relu(self.spatial(pooled)) * mean
+        descriptor = torch.cat([probs.mean(dim=(3, 4)), probs.amax(dim=(3, 4))], dim=-1)  # (B, N, 6)
+        g = self.score(descriptor).softmax(dim=1)[..., None, None]                       # (B, N, 1, 1, 1)
+        pooled = torch.stack([probs.mean(dim=2), probs.amax(dim=2)], dim=2)               # (B, N, 2, H, W)
+        s = torch.relu(self.spatial(pooled.flatten(0, 1))).unflatten(0, probs.shape[:2])  # (B, N, 1, H, W)
+        weighted = g * probs
+        mean = weighted.sum(dim=1)
+        attended = (weighted * s).sum(dim=1)
         return torch.logit(mean, eps=_EPS) + self.out(torch.cat([mean, attended], dim=1))
 
 

@@ -1,7 +1,7 @@
 """ModelConfig: every knob of the TVB model and the CVT baseline, in one frozen dataclass.
 
 The dataclass defaults are the CPU-sized TVB (4 cameras of 96x128, BEV 128x128 at 0.5 m,
-1.36 M parameters). `PRESETS` names the configurations the rest of coperc picks from,
+about 1 M parameters). `PRESETS` names the configurations the rest of coperc picks from,
 among them the paper-sized OPV2V ones (ResNet-34 layout, 256x256 at 0.390625 m, 512x512
 images). Every ablation of the paper is a field here, not a code path: no L_r is `l1=0`, no KL
 is `l2=l3=0`, no flow is `flow_steps=0`, BAF vs plain mean is `use_baf`, N is `samples`.
@@ -42,8 +42,7 @@ class ModelConfig:
     mlp_ratio: int = 2             # hidden width of the attention MLP, in multiples of embed_dim
     attend_strides: tuple[int, ...] = (8, 16, 32)  # backbone scales the BEV query attends to, in order
     query_stride: int = 4          # BEV grid cells per query cell (power of two). TVB uses a finer
-                                   # query than CVT (8), as in the paper; with CVT's query the features
-                                   # carry too little for feature fusion (docs/benchmarks.md, "Model").
+                                   # query than CVT: paper 128x128 query for a 256 grid (2) vs CVT's 1/8.
     attention_chunk: int = 4096    # queries per attention chunk: bounds the (chunk x cameras x keys)
                                    # logits in memory at OPV2V sizes; larger than the query = one pass
 
@@ -56,8 +55,8 @@ class ModelConfig:
                                    # climbs back up through them with skip connections
     latent_dim: int = 6            # z dimension (paper: 6)
     flow_steps: int = 4            # K planar steps on the posterior sample, 0..8 (paper: 4; 0 = no flow)
-    head_channels: int = 16        # hidden width of the latent head's per-cell MLP (head.py)
-    head_layers: int = 0           # hidden 1x1 conv layers before the mean logits and latent directions
+    head_channels: int = 16        # width of the per-sample 1x1 head ("fcomb")
+    head_layers: int = 1           # hidden 1x1 conv layers after the latent injection, before the logits
 
     # --- sampling and fusion --------------------------------------------------------------
     samples: int = 30              # N candidates at inference (paper: 30)

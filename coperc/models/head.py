@@ -17,36 +17,37 @@ def pointwise(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
 
 
 class LatentHead(nn.Module):
-    """The latent-injection head: per cell, mean logits a and D latent directions B; candidate n = a + B z_n.
+    """Tile z over H x W, concatenate it to the decoder features, 1x1 convs to class logits.
 
-    A per-cell MLP over the decoder features (`layers` hidden 1x1 convs, then one output conv)
-    gives, once per frame, 3 x (1 + D) channels per cell: the class logits a and, for each latent
-    dimension d, how far a unit of z_d moves them (B_d). The latent therefore enters linearly in
-    logit space, with a feature-dependent direction in every cell, as in low-rank stochastic
-    segmentation: candidates differ where the features say the scene is ambiguous. Per sample
-    that is a (1 + D)-term sum per cell, one batched matmul for all N samples, which is what keeps
-    N = 30 candidates on a 128 x 128 grid within a few milliseconds on one CPU core.
+    The first 1x1 conv over [features, tiled z] is split into its feature half (run once per
+    frame) and its latent half (on constant channels a 1x1 conv is a per-sample bias, a linear
+    map of z). That is the same function as the concatenation, but per sample only an add, a ReLU
+    and `layers` + 1 small 1x1 convs run, batched over all N samples at once.
     """
+
+    chunk = 2048  # cells per pass of the per-sample part
 
     def __init__(self, in_channels: int, latent_dim: int, hidden: int, layers: int) -> None:
         super().__init__()
-        widths = [in_channels] + [hidden] * layers
-        self.hidden = nn.ModuleList(nn.Linear(a, b) for a, b in zip(widths[:-1], widths[1:]))
-        self.out = nn.Linear(widths[-1], NUM_CLASSES * (1 + latent_dim))
-
-    def directions(self, features: torch.Tensor) -> torch.Tensor:
-        """features (B, C, H, W) -> (B, 1 + D, 3 * H * W): row 0 the mean logits a, row 1 + d the direction B_d."""
-        h = features.flatten(2)
-        for layer in self.hidden:
-            h = torch.relu(pointwise(layer, h))
-        return pointwise(self.out, h).view(features.shape[0], self.out.out_features // NUM_CLASSES, -1)
+        self.features = nn.Linear(in_channels, hidden)
+        self.latent = nn.Linear(latent_dim, hidden, bias=False)
+        self.hidden = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers))
+        self.out = nn.Linear(hidden, NUM_CLASSES)
 
     def forward(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W)."""
         b, _, height, width = features.shape
-        coefficients = torch.cat([z.new_ones(z.shape[:2] + (1,)), z], dim=-1)   # (B, N, 1 + D)
-        logits = torch.bmm(coefficients, self.directions(features))              # (B, N, 3 * H * W)
-        return logits.view(b, z.shape[1], NUM_CLASSES, height, width)
+        f = pointwise(self.features, features.flatten(2))                 # (B, hidden, P), once
+        bias = self.latent(z)[..., None]                                  # (B, N, hidden, 1)
+        out = f.new_empty(b, z.shape[1], NUM_CLASSES, height * width)
+        # Cell chunks keep the (B, N, hidden, chunk) intermediates in cache: at N = 30 on a 128x128
+        # grid that is about 5x faster on CPU than one pass over all cells. Cells are independent.
+        for start in range(0, height * width, self.chunk):
+            h = torch.relu(f[:, None, :, start:start + self.chunk] + bias)   # (B, N, hidden, chunk)
+            for layer in self.hidden:
+                h = torch.relu(pointwise(layer, h))
+            out[..., start:start + self.chunk] = pointwise(self.out, h)
+        return out.view(b, z.shape[1], NUM_CLASSES, height, width)
 
 
 class PlainHead(nn.Module):
