@@ -60,9 +60,11 @@ def test_with_every_message_lost_every_strategy_is_the_ego_alone(tiny_data, mode
                             comm_range_m=100.0)
     by = _by(result)
     ego = by[("lost", None, "ego")]
+    def ious(row: dict) -> list[float]:  # None (a class neither predicted nor present) as NaN, compared equal
+        return [np.nan if row["iou_cvt"][c] is None else row["iou_cvt"][c] for c in ego["iou_cvt"]]
+
     for name in ("mean", "max", "baf", "attention", "fcooper", "attfuse"):
-        np.testing.assert_allclose([by[("lost", None, name)]["iou_cvt"][c] for c in ego["iou_cvt"]],
-                                   list(ego["iou_cvt"].values()), atol=1e-6, err_msg=name)
+        np.testing.assert_allclose(ious(by[("lost", None, name)]), ious(ego), atol=1e-6, err_msg=name)
     assert {c["name"]: c["peers_per_group"] for c in result["meta"]["conditions"]} == {"perfect": 1.0, "lost": 0.0}
     plot_bytes(result, tmp_path / "bytes.png")
     assert (tmp_path / "bytes.png").stat().st_size > 1000

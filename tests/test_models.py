@@ -8,12 +8,16 @@ from pathlib import Path
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from coperc.config import load_scenario
 from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, load, save
 from coperc.models.cflow import (ConditionalPlanarFlow, gaussian_kl, gaussian_log_prob, gaussian_sample,
                                  planar_reparameterise, planar_step)
+from coperc.models.baf import BevAttentionFusion
+from coperc.models.head import LatentHead
 from coperc.models.losses import kl_terms
+from coperc.models.tvb import spread
 from coperc.sim.camera import CameraRig
 
 torch.set_num_threads(1)
@@ -221,6 +225,50 @@ def test_cvt_shapes(mode):
         out["losses"]["total"].backward()
     out = model.eval()(make_batch(targets=False))
     assert "losses" not in out and out["fused"].shape == (2, 3, 32, 32)
+
+
+# --- the per-sample parts against brute-force references ---------------------------------------
+
+@pytest.mark.parametrize("layers", [0, 2])
+def test_latent_head_equals_convs_over_features_and_tiled_z(layers):
+    torch.manual_seed(0)
+    head = LatentHead(in_channels=5, latent_dim=3, hidden=7, layers=layers).double()
+    head.chunk = 10   # several cell chunks, one of them partial (6 x 4 = 24 cells)
+    features, z = torch.randn(2, 5, 6, 4, dtype=torch.float64), torch.randn(2, 4, 3, dtype=torch.float64)
+    out = head(features, z)
+    assert out.shape == (2, 4, 3, 6, 4)
+    # reference: the concatenation [features, z tiled over H x W] through 1x1 convs, sample by sample
+    weight = torch.cat([head.features.weight, head.latent.weight], dim=1)[..., None, None]
+    for n in range(4):
+        tiled = z[:, n, :, None, None].expand(-1, -1, 6, 4)
+        h = torch.relu(F.conv2d(torch.cat([features, tiled], dim=1), weight, head.features.bias))
+        for layer in head.hidden:
+            h = torch.relu(F.conv2d(h, layer.weight[..., None, None], layer.bias))
+        torch.testing.assert_close(out[:, n], F.conv2d(h, head.out.weight[..., None, None], head.out.bias))
+
+
+def test_spread_is_the_population_std_of_the_candidates():
+    probs = torch.rand(2, 7, 3, 5, 6, dtype=torch.float64)
+    torch.testing.assert_close(spread(probs), probs.std(dim=1, correction=0))
+    assert torch.equal(spread(probs[:, :1]), torch.zeros(2, 3, 5, 6, dtype=torch.float64))
+
+
+def test_baf_matches_a_candidate_by_candidate_reference():
+    torch.manual_seed(0)
+    module = BevAttentionFusion(hidden=5, kernel=3).double()
+    torch.nn.init.normal_(module.out.weight, std=0.3)
+    probs = torch.rand(2, 6, 3, 8, 9, dtype=torch.float64)
+    fused = module(probs)
+    for b in range(2):
+        scores = torch.stack([module.score(torch.cat([p.mean(dim=(1, 2)), p.amax(dim=(1, 2))])) for p in probs[b]])
+        g = scores.softmax(dim=0)                                    # (N, 1)
+        mean = sum(g[n] * probs[b, n] for n in range(6))
+        attended = 0.0
+        for n in range(6):
+            pooled = torch.stack([probs[b, n].mean(dim=0), probs[b, n].max(dim=0).values])[None]
+            attended = attended + g[n] * torch.relu(module.spatial(pooled))[0] * probs[b, n]
+        expected = torch.logit(mean, eps=1e-6) + module.out(torch.cat([mean, attended])[None])[0]
+        torch.testing.assert_close(fused[b], expected)
 
 
 # --- the encoder runs once per frame, whatever N is ----------------------------------------------
