@@ -2,10 +2,12 @@
 
 TVB's forward makes a few tensors of megabytes per frame (at N = 30 the candidates and their
 probabilities are 6 MB each). glibc's malloc returns such blocks to the kernel when they are
-freed and asks for them again on the next frame, so every page of them page-faults anew. On one
-core that costs about as much as the arithmetic on them (docs/benchmarks.md, "Model"). PyTorch's
-CPU performance guide suggests swapping in jemalloc or tcmalloc for this reason; two mallopt
-calls get the same effect from glibc itself. Where the C library is not glibc this does nothing.
+freed and asks for them again on the next frame, so every page of them page-faults anew. How
+much that costs depends on how many such tensors a frame makes: for the shipped TVB at N = 50
+about 5 to 10 % of the forward, for a leaner per-sample path at N = 100 about 17 %
+(docs/benchmarks.md, "Model"). PyTorch's CPU performance guide suggests swapping in jemalloc or
+tcmalloc for this reason; two mallopt calls get the same effect from glibc itself. Where the C
+library is not glibc this does nothing.
 """
 
 from __future__ import annotations
