@@ -43,16 +43,15 @@ from coperc.data.groups import GroupsInMemory
 from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
 from coperc.eval.metrics import IoUAccumulator
 from coperc.fusion.feature_level import FeatureLevelFusion
-from coperc.fusion.strategies import (AgentFeatures, AgentMaps, FusionInput, FusionStrategy, build_strategies)
+from coperc.fusion.strategies import (KNOWN_STRATEGIES, AgentFeatures, AgentMaps, FusionInput, FusionStrategy,
+                                      build_strategies)
 from coperc.fusion.warp import warp
-from coperc.geometry import BevGrid
 from coperc.models.config import NUM_CLASSES
 from coperc.models.coop import CooperativeTVB
 from coperc.models.cvt import CVT
 from coperc.models.tvb import TVB
 from coperc.progress import progress
 
-MAP_STRATEGIES = ("ego", "mean", "max", "baf", "attention")
 DEFAULT_BUDGETS: tuple[int | None, ...] = (None, 100_000, 30_000, 10_000, 3_000, 1_000)
 
 
@@ -132,9 +131,8 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
     (see `format_markdown` for the tables). `frame_rate` is the simulation's, to turn latency
     into frames (coperc datasets record it as frame_rate_hz in data_protocol.yaml)."""
     tvb = models.tvb.eval()
-    cfg = tvb.config
-    grid = BevGrid(cfg.bev_height, cfg.bev_width, cfg.bev_resolution)
-    map_strategies = build_strategies(MAP_STRATEGIES, tvb.fusion)
+    grid = tvb.config.grid
+    map_strategies = build_strategies(KNOWN_STRATEGIES, tvb.fusion)
     scores: dict[tuple[str, str, str], IoUAccumulator] = defaultdict(lambda: IoUAccumulator(NUM_CLASSES))
     sent = _Sent()
     meta: dict[str, Any] = {"data": str(data), "split": split, "samples": samples, "seed": seed,
@@ -182,7 +180,7 @@ def run_coop_bench(data: str | Path, models: BenchModels, *, split: str = "test"
                     if got is not None:
                         warped, valid = warp(torch.from_numpy(np.ascontiguousarray(got)), to_ego[k], grid)
                         agents.append(AgentMaps(warped, valid))
-                    got = sent(groups.features[p].numpy(), PayloadKind.FEATURES, budget)
+                    got = sent(groups.features[p].numpy(), PayloadKind.FEATURES, budget) if models.coop else None
                     if got is not None:
                         features.append(AgentFeatures(torch.from_numpy(np.ascontiguousarray(got)), to_ego[k]))
                 inputs = FusionInput(ego=ego_candidates, ego_fused=ego_fused, agents=agents,
@@ -309,7 +307,7 @@ def plot_bytes(result: dict[str, Any], out_png: str | Path) -> None:
                          if r["strategy"] == name and r["bytes_per_message"])
             if pts:
                 ax.plot(*zip(*pts), marker="o", ms=3, label=_title(name),
-                        ls="--" if name in ("mean", "max", "attention", "baf") else "-")
+                        ls="--" if name in KNOWN_STRATEGIES else "-")
         if base is not None and base["iou_opv2v"][cls] is not None:
             ax.axhline(base["iou_opv2v"][cls], color="k", lw=0.8, ls=":", label="no fusion (TVB)")
         ax.set_xscale("log"), ax.set_xlabel("bytes per message (log)"), ax.set_title(f"{cls} IoU")

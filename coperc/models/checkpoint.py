@@ -39,6 +39,8 @@ Model = TVB | CVT | CooperativeTVB
 MODELS: dict[str, type[TVB] | type[CVT] | type[CooperativeTVB]] = {
     "tvb": TVB, "cvt": CVT, "coop_tvb": CooperativeTVB}
 WEIGHTS_DIR = Path(__file__).resolve().parents[1] / "weights"   # the shipped checkpoints (docs/model-card.md)
+
+
 def shipped_coop_checkpoint(fusion: str) -> Path:
     """Where the shipped cooperative TVB of a feature fusion lives: coperc/weights/coop-<fusion>.pt."""
     return WEIGHTS_DIR / f"coop-{fusion}.pt"

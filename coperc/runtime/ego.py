@@ -34,7 +34,7 @@ from coperc.eval.metrics import IoUAccumulator
 from coperc.fusion import AgentFeatures, AgentMaps, FusionInput, FusionStrategy
 from coperc.geometry import BevGrid, invert, pose_matrix
 from coperc.models.config import NUM_CLASSES
-from coperc.runtime.vehicle import bandwidth_levels, level_name
+from coperc.runtime.vehicle import bandwidth_levels, latent_seed, level_name
 from coperc.sim.bev import bev_ground_truth
 from coperc.sim.world import WorldFrame
 
@@ -151,7 +151,7 @@ class EgoNode:
                 raise ValueError("feature-level strategies need the ego's own BEV features")
             own = [AgentFeatures(torch.from_numpy(own_features), torch.eye(4))]
         inputs_base = dict(ego=torch.from_numpy(own_candidates), ego_fused=torch.from_numpy(own_fused),
-                           seed=(self.seed * 1_000_003 + frame.index) * 1_009 + ego_cav)
+                           seed=latent_seed(self.seed, frame.index, ego_cav))
         deadline = frame.time + self.dt
         world_to_ego = invert(ego_pose)
         placed: dict[tuple, AgentMaps | AgentFeatures] = {}

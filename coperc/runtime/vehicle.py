@@ -31,6 +31,12 @@ _OWN_CODEC = CodecSpec(ValueCodec.FLOAT16)
 _OWN_FEATURES_CODEC = CodecSpec(ValueCodec.FLOAT32)   # features have no [0, 1] range to keep float16 exact
 
 
+def latent_seed(scenario_seed: int, frame_index: int, cav: int) -> int:
+    """The seed of the latent draws for one vehicle's frame: a rerun gives the same candidates,
+    and the ego's feature-level strategies draw theirs from the same seed."""
+    return (scenario_seed * 1_000_003 + frame_index) * 1_009 + cav
+
+
 def bandwidth_levels(scenario: Scenario) -> list[float | None]:
     """The distinct link bandwidths (Mbps, None: unlimited) a run evaluates, in scenario order."""
     levels: list[float | None] = []
@@ -87,7 +93,7 @@ class VehicleNode:
         t1 = time.perf_counter()
         images = torch.from_numpy(views.images).permute(0, 3, 1, 2).float().div_(255.0)[None]
         # Latent draws seeded by (scenario seed, frame, vehicle): a rerun gives the same candidates.
-        generator = torch.Generator().manual_seed((self.scenario.seed * 1_000_003 + frame.index) * 1_009 + cav)
+        generator = torch.Generator().manual_seed(latent_seed(self.scenario.seed, frame.index, cav))
         features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
         out = self.model.decode(features, {}, samples=self.samples, generator=generator)
         candidates = torch.sigmoid(out["candidates"][0]).numpy()
