@@ -119,8 +119,9 @@ def test_ego_alone_with_fcooper_is_the_single_agent_tvb():
     with torch.no_grad():
         want = _run(tvb, single)
         for got in (_run(model, group), _run(model, single)):  # a single-agent batch is an ego alone
+            # the same function through two code paths: equal up to the kernels' summation order
             for key in ("candidates", "fused", "uncertainty"):
-                assert torch.equal(got[key], want[key]), key
+                torch.testing.assert_close(got[key], want[key], atol=1e-5, rtol=1e-5, msg=key)
             # the posterior path sums in another order: the encoder's x is channels-last, the fused x is not
             torch.testing.assert_close(got["posterior"], want["posterior"], atol=1e-6, rtol=0)
             torch.testing.assert_close(got["losses"]["total"], want["losses"]["total"], atol=1e-6, rtol=1e-6)

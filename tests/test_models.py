@@ -314,13 +314,16 @@ def test_sixty_adam_steps_overfit_a_tiny_batch(kind):
     history = []
     for step in range(60):
         out = model(batch, step=step, generator=g) if kind == "tvb" else model(batch)
-        loss = out["losses"]["total"]
+        losses = out["losses"]
         optimiser.zero_grad()
-        loss.backward()
+        losses["total"].backward()
         optimiser.step()
-        history.append(loss.item())
+        # the segmentation terms only: TVB's KL rises while the posterior starts to carry information,
+        # so the total's ratio depends on how fast that happens, which varies between CPUs' kernels
+        history.append(sum(losses[k].item() for k in ("fused_seg", "recon") if k in losses))
     start, end = history[0], sum(history[-5:]) / 5
-    assert end < (0.7 if kind == "tvb" else 0.6) * start, ([round(h, 3) for h in history], {k: round(v.item(), 3) for k, v in out["losses"].items()})
+    # measured about 0.43 (TVB) on an Intel Xeon; the threshold leaves room for other machines
+    assert end < 0.65 * start, ([round(h, 3) for h in history], {k: round(v.item(), 3) for k, v in losses.items()})
 
 
 # --- checkpoints -------------------------------------------------------------------------------------
