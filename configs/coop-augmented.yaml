@@ -2,11 +2,10 @@
 # late (200 ms in data written with --stride 2, placed with its pose then) and each peer is dropped
 # with probability 0.2, so the fusion learns to live with late and missing messages.
 #
-#   coperc train --config configs/coop-augmented.yaml --fusion attfuse --data data/v1 --out runs/coop-attfuse-aug-s0
+#   coperc train --config configs/coop-augmented.yaml --fusion attfuse --data data/coop --out runs/coop-attfuse-aug-s0
 kind: tvb
 preset: tvb
-model:
-  pos_weight: [16.0, 1.0, 4.0]
+model: {}
 init_from: coperc/weights/tvb.pt
 freeze: [encoder, prior, posterior]
 steps: 600

@@ -5,11 +5,10 @@
 # decoder's up path, the head and BAF on the fused features keeps a trained model to a few
 # hundred kB over tvb.pt (checkpoint.py: extra["base"]).
 #
-#   coperc train --config configs/coop.yaml --fusion attfuse --data data/v1 --out runs/coop-attfuse
+#   coperc train --config configs/coop.yaml --fusion attfuse --data data/coop --out runs/coop-attfuse
 kind: tvb
 preset: tvb
-model:
-  pos_weight: [16.0, 1.0, 4.0]     # as the shipped TVB's second stage
+model: {}
 init_from: coperc/weights/tvb.pt
 freeze: [encoder, prior, posterior]
 steps: 600

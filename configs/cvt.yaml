@@ -1,4 +1,5 @@
-# The deterministic CVT baseline, same data and recipe as tvb.yaml (batch 8: it is 4x cheaper a step).
+# The deterministic CVT baseline, same data, geometric prior and recipe as tvb.yaml; its BEV
+# query is CVT's 1/8 of the grid (TVB's is 1/4). Batch 8: a step costs about half of TVB's.
 # coperc/weights/cvt.pt; TVB is compared with it.
 kind: cvt
 preset: cvt
@@ -7,8 +8,8 @@ steps: 3000
 batch_size: 8
 lr: 0.002
 warmup_steps: 100
-val_every: 500
-val_limit: 120
+val_every: 250
+val_limit: 240
 val_samples: 4
 seed: 0
 threads: 1

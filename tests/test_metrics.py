@@ -1,8 +1,11 @@
 """Metrics against brute-force definitions."""
 
-import numpy as np
+import math
 
-from coperc.eval.metrics import (IoUAccumulator, confusion, expected_calibration_error,
+import numpy as np
+import pytest
+
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, confusion, expected_calibration_error,
                                  generalised_energy_distance, iou_from_counts)
 
 
@@ -51,3 +54,42 @@ def test_ged_brute_force():
     assert np.isclose(generalised_energy_distance(s, y), 2 * cross - within)
     same = np.repeat(y, 3, axis=0)
     assert np.isclose(generalised_energy_distance(same, y), 0.0)
+
+
+def test_spread_auroc_matches_the_pairwise_definition():
+    rng = np.random.default_rng(3)
+    score = (rng.integers(0, 50, size=(3, 6, 7)) + 0.5) / 50.0  # bin centres: one value per bin
+    prob, target = rng.random((3, 6, 7)), rng.random((3, 6, 7)) > 0.6
+    detector = ErrorDetector(bins=50)
+    detector.add(score, prob, target)
+    wrong = (prob >= 0.5) != target
+    s_wrong, s_right = score[wrong], score[~wrong]
+    pairs = (s_wrong[:, None] > s_right[None]).sum() + 0.5 * (s_wrong[:, None] == s_right[None]).sum()
+    assert detector.auroc() == pytest.approx(pairs / (len(s_wrong) * len(s_right)), abs=1e-12)
+    perfect = ErrorDetector(bins=10)
+    perfect.add(wrong.astype(float) * 0.95, prob, target)        # high exactly where wrong
+    assert perfect.auroc() == pytest.approx(1.0)
+    assert math.isnan(ErrorDetector().auroc())
+
+
+def test_bootstrap_interval_holds_the_estimate_and_narrows_with_more_frames():
+    rng = np.random.default_rng(0)
+
+    def accumulated(frames: int) -> IoUAccumulator:
+        acc = IoUAccumulator(2)
+        for _ in range(frames):
+            target = rng.random((2, 8, 8)) > 0.5
+            acc.add(np.where(rng.random((2, 8, 8)) < 0.8, target, ~target).astype(float), target)
+        return acc
+
+    few, many = accumulated(20), accumulated(500)
+    for acc in (few, many):
+        bounds = acc.bootstrap(resamples=400)
+        for way, point in (("opv2v", acc.opv2v()), ("cvt", acc.cvt())):
+            assert np.all(bounds[way][:, 0] <= point) and np.all(point <= bounds[way][:, 1])
+    width = lambda acc: np.diff(acc.bootstrap(resamples=400)["opv2v"], axis=1)
+    assert np.all(width(many) < 0.5 * width(few))
+    same = IoUAccumulator(1)
+    for _ in range(5):
+        same.add(np.ones((1, 2, 2)), np.array([[[1, 0], [1, 1]]]))
+    np.testing.assert_allclose(same.bootstrap()["cvt"], [[0.75, 0.75]])

@@ -36,18 +36,23 @@ class SplitInMemory:
         """Read `split` of the OPV2V-layout folder `root` (bad samples are skipped and listed)."""
         data = Opv2vDataset(root, split, on_error="skip")
         keys = data.keys[:limit] if limit else data.keys
-        columns: dict[str, list[torch.Tensor]] = {k: [] for k in
-                                                  ("images", "intrinsics", "cam_to_ego", "bev", "visibility")}
+        # Filled in place, sample by sample: a list of per-sample tensors stacked at the end needs
+        # twice the memory, and with the allocator keeping freed blocks (coperc.allocator) the
+        # decoded float images of every sample fragment the heap to about 1 MB a sample more.
+        columns: dict[str, torch.Tensor] = {}
         names = []
         for index in progress(range(len(keys)), len(keys), f"loading {split}", unit="samples"):
             sample = data[index]
-            columns["images"].append((sample["images"] * 255.0).round().to(torch.uint8))
-            columns["intrinsics"].append(sample["intrinsics"])
-            columns["cam_to_ego"].append(sample["cam_to_ego"])
-            columns["bev"].append(sample["bev"] > 0.5)
-            columns["visibility"].append(sample["visibility"] > 0.5)
+            row = {"images": (sample["images"] * 255.0).round_().to(torch.uint8),
+                   "intrinsics": sample["intrinsics"], "cam_to_ego": sample["cam_to_ego"],
+                   "bev": sample["bev"] > 0.5, "visibility": sample["visibility"] > 0.5}
+            if not columns:
+                columns = {k: torch.empty((len(keys), *v.shape), dtype=v.dtype) for k, v in row.items()}
+            slot = len(names)   # skipped samples leave no gap
+            for key, value in row.items():
+                columns[key][slot] = value
             names.append(f"{sample['scenario']}/{sample['cav_id']}/{sample['timestamp']:06d}")
-        stacked = {k: torch.stack(v) for k, v in columns.items()}
+        stacked = {k: v[:len(names)] for k, v in columns.items()}
         return cls(names=names, skipped=dict(data.skipped), **stacked)
 
     def __len__(self) -> int:

@@ -15,7 +15,7 @@ import torch
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
-from coperc.eval.metrics import (IoUAccumulator, calibration_histogram, ece_from_histogram,
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, ece_from_histogram,
                                  generalised_energy_distance)
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
@@ -38,6 +38,8 @@ class Scores:
     ged: list[float] = field(default_factory=list)
     # per confidence bin: cell count, summed confidence, summed positives (ECE over the whole split)
     calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, CALIBRATION_BINS)))
+    # the candidates' per-cell spread (std of their probabilities) against the fused map's errors
+    spread: ErrorDetector = field(default_factory=ErrorDetector)
 
     def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
             visibility: np.ndarray | None = None) -> None:
@@ -49,6 +51,8 @@ class Scores:
         self.calibration += calibration_histogram(fused, target, CALIBRATION_BINS)
         if diversity and len(candidates) > 1:
             self.ged.append(generalised_energy_distance(candidates >= 0.5, target[None]))
+            # std of probabilities in [0, 1] is at most 0.5: scaled to [0, 1] for the histogram
+            self.spread.add(2.0 * candidates.std(axis=0), fused, target)
 
     def ece(self) -> float:
         """Expected calibration error of every cell and class of the split, 10 equal-width bins."""
@@ -68,8 +72,15 @@ class Scores:
         if self.visible.per_frame:
             out["iou_opv2v"]["vehicle_visible"] = finite_or_none(self.visible.opv2v()[0])
             out["iou_cvt"]["vehicle_visible"] = finite_or_none(self.visible.cvt()[0])
+        intervals = self.iou.bootstrap()
+        for way in ("opv2v", "cvt"):
+            out[f"iou_{way}_ci95"] = {n: [finite_or_none(v) for v in bounds]
+                                      for n, bounds in zip(CLASS_NAMES, intervals[way])}
         if self.ged:
             out["ged2"] = float(np.mean(self.ged))
+            wrong, right = self.spread.mean_score()
+            out["spread"] = {"auroc_as_error_detector": finite_or_none(self.spread.auroc()),
+                             "mean_where_wrong": wrong / 2.0, "mean_where_right": right / 2.0}
         return out
 
 

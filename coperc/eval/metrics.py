@@ -50,11 +50,13 @@ class IoUAccumulator:
     threshold: float = THRESHOLD
     per_frame: list[np.ndarray] = field(default_factory=list)
     counts: np.ndarray | None = None
+    frame_counts: list[np.ndarray] = field(default_factory=list)  # (C, 3) per frame, for the bootstrap
 
     def add(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Add one frame: (C, H, W) probabilities and targets."""
         c = confusion(prob, target, self.threshold, mask)
         self.counts = c if self.counts is None else self.counts + c
+        self.frame_counts.append(c)
         # A frame where a class is neither present nor predicted has an empty union (0/0):
         # it is NaN here and left out of the per-frame mean rather than counted as 0 or 1.
         self.per_frame.append(iou_from_counts(c))
@@ -72,6 +74,71 @@ class IoUAccumulator:
         if self.counts is None:
             return np.full(self.classes, np.nan)
         return iou_from_counts(self.counts)
+
+    def bootstrap(self, resamples: int = 1000, seed: int = 0, level: float = 0.95) -> dict[str, np.ndarray]:
+        """Percentile bootstrap over frames: {"opv2v": (C, 2), "cvt": (C, 2)} lower and upper bounds.
+
+        Frames are resampled with replacement, both IoUs recomputed on each resample; a class
+        undefined on every frame has NaN bounds. Frames of one sequence are correlated, so the
+        interval is a lower bound on the uncertainty about unseen traffic.
+        """
+        if not self.per_frame:
+            return {"opv2v": np.full((self.classes, 2), np.nan), "cvt": np.full((self.classes, 2), np.nan)}
+        ious, counts = np.stack(self.per_frame), np.stack(self.frame_counts)     # (F, C), (F, C, 3)
+        picks = np.random.default_rng(seed).integers(0, len(ious), size=(resamples, len(ious)))
+        defined = np.isfinite(ious)
+        frame_sums = np.where(defined, ious, 0.0)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            opv2v = frame_sums[picks].sum(1) / defined[picks].sum(1)              # (R, C)
+        cvt = iou_from_counts(counts[picks].sum(1))                               # (R, C)
+        tail = (1.0 - level) / 2.0 * 100.0
+
+        def bounds(values: np.ndarray) -> np.ndarray:
+            out = np.full((self.classes, 2), np.nan)
+            for c in range(self.classes):
+                col = values[:, c][np.isfinite(values[:, c])]
+                if len(col):
+                    out[c] = np.percentile(col, [tail, 100.0 - tail])
+            return out
+
+        return {"opv2v": bounds(opv2v), "cvt": bounds(cvt)}
+
+
+@dataclass
+class ErrorDetector:
+    """How well a per-cell score (the candidates' spread) flags the cells the fused map gets wrong.
+
+    Scores in [0, 1] are binned (`bins` equal-width bins), one histogram for wrong cells and one
+    for right ones, so a whole split costs no memory; AUROC comes from the two histograms, ties
+    within a bin counted half (exact for scores that fall on distinct bins).
+    """
+
+    bins: int = 1000
+    wrong: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    right: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def add(self, score: np.ndarray, prob: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD) -> None:
+        """One frame: per-cell score, fused probabilities and targets, all (C, H, W)."""
+        if not len(self.wrong):
+            self.wrong, self.right = np.zeros(self.bins), np.zeros(self.bins)
+        index = np.clip((np.asarray(score) * self.bins).astype(np.int64), 0, self.bins - 1)
+        error = (np.asarray(prob) >= threshold) != (np.asarray(target) > 0.5)
+        self.wrong += np.bincount(index[error], minlength=self.bins)
+        self.right += np.bincount(index[~error], minlength=self.bins)
+
+    def auroc(self) -> float:
+        """P(score of a wrong cell > score of a right cell); NaN without both kinds of cell."""
+        n_wrong, n_right = self.wrong.sum(), self.right.sum()
+        if not n_wrong or not n_right:
+            return float("nan")
+        right_below = np.cumsum(self.right) - self.right                 # right cells in lower bins
+        return float((self.wrong * (right_below + 0.5 * self.right)).sum() / (n_wrong * n_right))
+
+    def mean_score(self) -> tuple[float, float]:
+        """Mean binned score (bin centre) of the wrong cells and of the right ones."""
+        centres = (np.arange(self.bins) + 0.5) / self.bins
+        return (float((self.wrong * centres).sum() / max(self.wrong.sum(), 1)),
+                float((self.right * centres).sum() / max(self.right.sum(), 1)))
 
 
 def calibration_histogram(prob: np.ndarray, target: np.ndarray, bins: int = 10) -> np.ndarray:

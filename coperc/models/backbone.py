@@ -2,7 +2,8 @@
 
 Stem (3x3 conv, stride 2) then four stages at strides 4, 8, 16, 32; each stage's first block
 halves the resolution. `blocks=(1, 1, 1, 1)` is the small CPU backbone, `(3, 4, 6, 3)` with
-widths (64, 128, 256, 512) is ResNet-34's layout. The encoder uses strides 8, 16 and 32.
+widths (64, 128, 256, 512) is ResNet-34's layout. Every stage's output is returned; the encoder
+attends to the ones its config names.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -34,9 +36,9 @@ class BasicBlock(nn.Module):
 
 
 class ResNetBackbone(nn.Module):
-    """Image features at strides 8, 16 and 32."""
+    """Image features at strides 4, 8, 16 and 32."""
 
-    strides = (8, 16, 32)
+    strides = (4, 8, 16, 32)
 
     def __init__(self, widths: Sequence[int], blocks: Sequence[int]) -> None:
         super().__init__()
@@ -48,14 +50,38 @@ class ResNetBackbone(nn.Module):
                                         *[BasicBlock(width, width) for _ in range(count - 1)]))
             prev = width
         self.stages = nn.ModuleList(stages)
-        self.channels = {8: widths[1], 16: widths[2], 32: widths[3]}
+        self.channels = dict(zip(self.strides, widths))
 
     def forward(self, images: torch.Tensor) -> dict[int, torch.Tensor]:
-        """(B, 3, H, W) in [0, 1] -> {stride: (B, C_stride, H / stride, W / stride)} for strides 8, 16, 32."""
+        """(B, 3, H, W) in [0, 1] -> {stride: (B, C_stride, H / stride, W / stride)} for strides 4, 8, 16, 32."""
         x = self.stem(images * 2.0 - 1.0)  # centre the pixels; the stem's BatchNorm handles scale
         out = {}
-        for stride, stage in zip((4, 8, 16, 32), self.stages):
+        for stride, stage in zip(self.strides, self.stages):
             x = stage(x)
-            if stride in self.channels:
-                out[stride] = x
+            out[stride] = x
         return out
+
+
+class FeatureMerge(nn.Module):
+    """A small neck: backbone scales projected to `channels` (1x1 conv), upsampled to the finest and summed.
+
+    Gives one map with the finest scale's resolution and the coarser scales' context, so a single
+    cross-view layer can attend to it (the geometric encoder: one sampling pass instead of one per scale).
+    """
+
+    def __init__(self, in_channels: dict[int, int], strides: Sequence[int], channels: int) -> None:
+        super().__init__()
+        self.strides = tuple(sorted(strides))
+        self.proj = nn.ModuleList(nn.Sequential(nn.Conv2d(in_channels[s], channels, 1, bias=False),
+                                                nn.BatchNorm2d(channels)) for s in self.strides)
+        self.out = nn.Sequential(nn.ReLU(), nn.Conv2d(channels, channels, 3, 1, 1, bias=False),
+                                 nn.BatchNorm2d(channels), nn.ReLU())
+
+    def forward(self, features: dict[int, torch.Tensor]) -> dict[int, torch.Tensor]:
+        """{stride: map} -> {finest stride: merged (B, channels, H / finest, W / finest)}."""
+        finest = features[self.strides[0]]
+        total = self.proj[0](finest)
+        for stride, proj in zip(self.strides[1:], self.proj[1:]):
+            total = total + F.interpolate(proj(features[stride]), size=finest.shape[-2:], mode="bilinear",
+                                          align_corners=False)
+        return {self.strides[0]: self.out(total)}

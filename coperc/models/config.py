@@ -41,6 +41,15 @@ class ModelConfig:
     heads: int = 4                 # attention heads; embed_dim / heads channels each
     mlp_ratio: int = 2             # hidden width of the attention MLP, in multiples of embed_dim
     attend_strides: tuple[int, ...] = (8, 16, 32)  # backbone scales the BEV query attends to, in order
+                                   # (4, 8, 16, 32 available)
+    neck_strides: tuple[int, ...] = ()  # backbone scales merged into one map at the finest of them
+                                   # (backbone.FeatureMerge, embed_dim channels) before attention; then
+                                   # attend_strides must be that finest stride alone. () = no neck.
+    geometric_prior: bool = False  # True: each query attends only to the features where its pillar
+                                   # projects in each camera (attention.py); False: CVT's dense attention,
+                                   # the geometry learned from data. False keeps older checkpoints loading.
+    pillar_heights: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)  # metres above the ground of a query cell's
+                                   # points, with geometric_prior (cameras sit at 1.7 m, cars are ~1.5 m)
     query_stride: int = 4          # BEV grid cells per query cell (power of two). TVB uses a finer
                                    # query than CVT: paper 128x128 query for a 256 grid (2) vs CVT's 1/8.
     attention_chunk: int = 4096    # queries per attention chunk: bounds the (chunk x cameras x keys)
@@ -98,8 +107,14 @@ class ModelConfig:
             raise bad("query_stride", f"must divide the grid {self.bev_height}x{self.bev_width}")
         if len(self.decoder_channels) != int(math.log2(self.query_stride)):
             raise bad("decoder_channels", f"needs log2(query_stride)={int(math.log2(self.query_stride))} entries")
-        if not self.attend_strides or any(s not in (8, 16, 32) for s in self.attend_strides):
-            raise bad("attend_strides", "entries must be among the backbone strides 8, 16, 32")
+        if not self.attend_strides or any(s not in (4, 8, 16, 32) for s in self.attend_strides):
+            raise bad("attend_strides", "entries must be among the backbone strides 4, 8, 16, 32")
+        if self.neck_strides and (any(s not in (4, 8, 16, 32) for s in self.neck_strides)
+                                  or tuple(self.attend_strides) != (min(self.neck_strides),)):
+            raise bad("neck_strides", "entries among 4, 8, 16, 32, and attend_strides must then be "
+                      "(the finest of them,): the layer attends to the merged map")
+        if not self.pillar_heights or any(not -5.0 <= z <= 20.0 for z in self.pillar_heights):
+            raise bad("pillar_heights", "needs at least one height, each in [-5, 20] metres")
         if len(self.backbone_widths) != 4 or len(self.backbone_blocks) != 4 or min(self.backbone_blocks) < 1:
             raise bad("backbone_blocks", "backbone_widths and backbone_blocks need 4 entries, blocks >= 1")
         if not self.latent_channels:
@@ -148,11 +163,16 @@ class ModelConfig:
         return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
 
 
-# Named configurations. "tvb"/"cvt" are the CPU defaults; the OPV2V ones follow the paper
-# (ResNet-34 layout, 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT).
+# Named configurations. "tvb"/"cvt" are the CPU defaults, with the geometric prior: the backbone's
+# strides 4, 8 and 16 merged at stride 4, one projected cross-view layer. The OPV2V ones follow the
+# paper (ResNet-34 layout, 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT).
+GEOMETRIC: dict[str, Any] = {"geometric_prior": True, "neck_strides": (4, 8, 16), "attend_strides": (4,)}
 PRESETS: dict[str, ModelConfig] = {
-    "tvb": ModelConfig(),
-    "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16)),
+    "tvb": ModelConfig(**GEOMETRIC),
+    "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16), **GEOMETRIC),
+    # the paper's plain recipe: CVT's dense attention, the camera geometry learned from data
+    "tvb-dense": ModelConfig(),
+    "cvt-dense": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16)),
     "tvb-opv2v": ModelConfig(
         bev_height=256, bev_width=256, bev_resolution=0.390625,
         backbone_widths=(64, 128, 256, 512), backbone_blocks=(3, 4, 6, 3),
