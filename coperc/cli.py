@@ -41,10 +41,15 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_dataset(args: argparse.Namespace) -> int:
-    """Simulate a scenario and write an OPV2V camera-track folder."""
+    """Simulate a scenario and write OPV2V camera-track folders, each with one fixed set of CAVs.
+
+    OpenCOOD indexes every CAV of a folder by the first CAV's timestamps, so a new folder
+    (`<scenario>_seed<S>_part<k>`, see `scenario_part_name`) starts when the traffic resets or
+    the set of CAVs changes.
+    """
     import dataclasses
 
-    from coperc.data.opv2v import write_frame, write_protocol
+    from coperc.data.opv2v import scenario_part_name, write_frame, write_protocol
     from coperc.progress import progress
     from coperc.sim.sensors import Sensors
     from coperc.sim.world import World
@@ -52,18 +57,29 @@ def cmd_dataset(args: argparse.Namespace) -> int:
     scn = _load(args.scenario)
     seed = args.seed if args.seed is not None else scn.seed + SPLIT_SEED_OFFSET[args.split]
     scn = dataclasses.replace(scn, seed=seed)
-    folder = f"{scn.name}_seed{seed}"
+    base = f"{scn.name}_seed{seed}"
     total = args.frames * args.stride
     world, sensors = World(scn), Sensors(scn)
+    folders: list[str] = []
+    current: tuple[int, frozenset[int]] | None = None  # (episode, CAV ids) of the open folder
+    short = False
     try:
-        write_protocol(args.out, args.split, folder, scn)
-        for frame in progress(world.frames(total), total, f"{folder} {args.split}"):
+        for frame in progress(world.frames(total), total, f"{base} {args.split}"):
             if frame.index % args.stride:
                 continue
-            write_frame(args.out, args.split, folder, frame, sensors.observe(frame), scn.comm.range_m)
+            if (frame.episode, frozenset(frame.cav_ids)) != current:
+                current = (frame.episode, frozenset(frame.cav_ids))
+                folders.append(scenario_part_name(base, len(folders)))
+                write_protocol(args.out, args.split, folders[-1], scn, cav_ids=tuple(frame.cav_ids))
+            if len(frame.cav_ids) < scn.cavs.count and not short:
+                short = True
+                print(f"coperc: warning: frame {frame.index} has {len(frame.cav_ids)} CAVs, fewer than "
+                      f"cavs.count {scn.cavs.count}: the road has no more vehicles", file=sys.stderr)
+            write_frame(args.out, args.split, folders[-1], frame, sensors.observe(frame), scn.comm.range_m)
     finally:
         world.close()
-    print(f"wrote {args.frames} frames x {scn.cavs.count} CAVs to {Path(args.out) / args.split / folder}")
+    print(f"wrote {args.frames} frames to {len(folders)} scenario folder(s) of one fixed set of CAVs "
+          f"each: {Path(args.out) / args.split / base}" + ("_part*" if len(folders) > 1 else ""))
     return 0
 
 
@@ -359,7 +375,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("dataset", help="simulate a scenario and write an OPV2V-layout dataset",
                        description="Simulate SCENARIO and write camera images, poses and BEV "
                                    "ground truth in the OPV2V camera-track layout: "
-                                   "OUT/SPLIT/<scenario>_seed<S>/<cav_id>/<timestamp>.yaml ...")
+                                   "OUT/SPLIT/<scenario>_seed<S>[_part<k>]/<cav_id>/<timestamp>.yaml ...; a new folder "
+                                   "starts when the traffic resets or the set of CAVs changes")
     p.add_argument("scenario", metavar="SCENARIO", help="scenario YAML file")
     p.add_argument("--frames", type=_positive, default=100, help="frames to write (default 100)")
     p.add_argument("--out", required=True, help="dataset root folder")

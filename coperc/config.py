@@ -1,15 +1,19 @@
 """Scenario files: schema, defaults and validation.
 
 A scenario is a YAML mapping whose sections map onto the frozen dataclasses below. Loading
-checks every key against the schema: an unknown key, a wrong type, an out-of-range value or a
-missing file raises `ScenarioError` whose message names the file, the key path and what was
-expected. Defaults are chosen to run on a 2-core laptop; every size scales up by config.
+checks every key against the schema: an unknown key, a key given twice, a wrong type, an
+out-of-range value or a missing file raises `ScenarioError` whose message names the file, the key
+path and what was expected. `env.config` goes to highway-env as it is, except that the keys coperc
+relies on (`ENV_CONFIG_KEYS`) are checked too, and so is `cavs.count` against the vehicles the
+environment puts on the road where that number is known. Defaults are chosen to run on a 2-core
+laptop; every size scales up by config.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import re
 import types
 import typing
 from dataclasses import dataclass, field
@@ -24,9 +28,10 @@ class ScenarioError(ValueError):
 
 
 def _spec(default: Any = dataclasses.MISSING, *, lo: float | None = None, hi: float | None = None,
-          lo_open: bool = False, doc: str = "", factory: Any = None) -> Any:
-    """A dataclass field with validation bounds (inclusive unless `lo_open`) and a doc string."""
-    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc}
+          lo_open: bool = False, doc: str = "", factory: Any = None, hint: str = "") -> Any:
+    """A dataclass field with validation bounds (inclusive unless `lo_open`) and a doc string;
+    `hint` is added to the out-of-range message after the bounds."""
+    meta = {"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc, "hint": hint}
     if factory is not None:
         return field(default_factory=factory, metadata=meta)
     return field(default=default, metadata=meta)
@@ -135,10 +140,13 @@ class CommSection:
 
     range_m: float = _spec(70.0, lo=0, hi=10000, lo_open=True)
     bandwidth_mbps: tuple[float | None, ...] = _spec(
-        factory=lambda: (0.1, 0.5, 1.0, 3.0, 6.0, 27.0, None), doc="null means unlimited")
-    latency_ms: tuple[float, ...] = _spec(factory=lambda: (0.0, 100.0))
+        factory=lambda: (0.1, 0.5, 1.0, 3.0, 6.0, 27.0, None), lo=0, hi=100000, lo_open=True,
+        hint=" or null (unlimited)", doc="each > 0; null means unlimited")
+    latency_ms: tuple[float, ...] = _spec(factory=lambda: (0.0, 100.0), lo=0, hi=60000,
+                                          doc="each one-way latency, milliseconds")
     jitter_ms: float = _spec(10.0, lo=0, hi=10000)
-    loss: tuple[float, ...] = _spec(factory=lambda: (0.0, 0.2))
+    loss: tuple[float, ...] = _spec(factory=lambda: (0.0, 0.2), lo=0, hi=1,
+                                    doc="each a message loss probability")
     burst_length: float = _spec(1.0, lo=1, hi=1000, doc="mean loss burst length in messages (1: independent)")
     pose_noise: PoseNoise = _spec(factory=PoseNoise)
 
@@ -284,15 +292,18 @@ def _convert(value: Any, tp: Any, where: str, base: Path | None) -> Any:
 
 
 def _check_range(value: Any, meta: dict, where: str) -> None:
-    values = value if isinstance(value, tuple) else (value,)
+    """Check a number, or each number of a list (named `where[i]`), against the field's bounds."""
+    items = enumerate(value) if isinstance(value, tuple) else ((None, value),)
     lo, hi = meta.get("lo"), meta.get("hi")
-    for v in values:
+    for i, v in items:
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             continue
         below = lo is not None and (v <= lo if meta.get("lo_open") else v < lo)
         if below or (hi is not None and v > hi):
             left = "(" if meta.get("lo_open") else "["
-            raise ScenarioError(f"{where}: expected a value in {left}{lo}, {hi}], got {v!r}")
+            at = where if i is None else f"{where}[{i}]"
+            raise ScenarioError(f"{at}: expected a value in {left}{lo}, {hi}]{meta.get('hint', '')}, "
+                                f"got {v!r}")
 
 
 def _build(cls: type, data: Any, where: str, base: Path | None) -> Any:
@@ -317,6 +328,69 @@ def _build(cls: type, data: Any, where: str, base: Path | None) -> Any:
     return cls(**kwargs)
 
 
+# The env.config keys coperc relies on (the world reads `other_vehicles_type` itself; the others
+# size the traffic the CAVs are drawn from): type and sane bounds, as the schema's fields. Any
+# other key goes to highway-env unchecked.
+ENV_CONFIG_KEYS: dict[str, tuple[type, dict[str, Any]]] = {
+    "controlled_vehicles": (int, {"lo": 1, "hi": 100}),
+    "vehicles_count": (int, {"lo": 0, "hi": 1000}),
+    "initial_vehicle_count": (int, {"lo": 0, "hi": 1000}),
+    "lanes_count": (int, {"lo": 1, "hi": 16}),
+    "vehicles_density": (float, {"lo": 0, "hi": 100, "lo_open": True}),
+    "spawn_probability": (float, {"lo": 0, "hi": 1}),
+    "other_vehicles_type": (str, {}),
+}
+_CLASS_PATH = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)+")
+
+# highway-env's defaults of those keys for each environment (as of highway-env 1.12).
+_ENV_DEFAULTS: dict[str, dict[str, Any]] = {
+    "highway-v0": {"controlled_vehicles": 1, "vehicles_count": 50},
+    "intersection-v1": {"controlled_vehicles": 1, "initial_vehicle_count": 10, "spawn_probability": 0.6},
+}
+
+
+def vehicles_available(env_id: str, config: dict[str, Any]) -> tuple[int, str] | None:
+    """The most vehicles highway-env puts on the road in one episode of `env_id` configured with
+    `config`, and where that number comes from; None when it is not known in advance (vehicles
+    keep arriving during the episode)."""
+    cfg = {**_ENV_DEFAULTS.get(env_id, {}), **config}
+    if env_id == "highway-v0":
+        # One platoon of others per controlled vehicle, `vehicles_count` others in all; none leaves.
+        return (cfg["controlled_vehicles"] + cfg["vehicles_count"],
+                "env.config.controlled_vehicles + env.config.vehicles_count")
+    if env_id == "intersection-v1":
+        if cfg["spawn_probability"] > 0:
+            return None
+        # initial_vehicle_count - 1 random vehicles and a challenger, then the controlled ones.
+        return (cfg["controlled_vehicles"] + cfg["initial_vehicle_count"],
+                "env.config.controlled_vehicles + env.config.initial_vehicle_count, "
+                "env.config.spawn_probability 0")
+    if env_id in ("merge-v0", "roundabout-v0"):
+        return 5, "fixed by highway-env"  # one controlled vehicle and four others
+    return None
+
+
+def _check_env_config(scn: Scenario) -> None:
+    config = scn.env.config
+    for key in ("duration", "simulation_frequency", "policy_frequency", "action", "observation"):
+        if key in config:
+            raise ScenarioError(f"env.config.{key}: set by coperc (from frame_rate and "
+                                f"episode_seconds); remove it")
+    for key, (tp, meta) in ENV_CONFIG_KEYS.items():
+        if key in config:
+            where = f"env.config.{key}"
+            _check_range(_convert(config[key], tp, where, None), meta, where)
+    vehicle_type = config.get("other_vehicles_type")
+    if vehicle_type is not None and not _CLASS_PATH.fullmatch(vehicle_type):
+        raise ScenarioError(f"env.config.other_vehicles_type: expected a dotted class path such as "
+                            f"'highway_env.vehicle.behavior.IDMVehicle', got {vehicle_type!r}")
+    available = vehicles_available(scn.env.id, config)
+    if available is not None and scn.cavs.count > available[0]:
+        most, why = available
+        raise ScenarioError(f"cavs.count: expected at most {most}, the vehicles {scn.env.id} puts on the "
+                            f"road ({why}), got {scn.cavs.count}")
+
+
 def _cross_checks(scn: Scenario) -> None:
     if scn.cavs.ego >= scn.cavs.count:
         raise ScenarioError(f"cavs.ego: expected an index below cavs.count ({scn.cavs.count}), "
@@ -330,10 +404,7 @@ def _cross_checks(scn: Scenario) -> None:
         raise ScenarioError("appearance.lighting: expected at least one of 'day', 'dusk', 'night'")
     if not scn.fusion.strategies:
         raise ScenarioError("fusion.strategies: expected at least one strategy")
-    for key in ("duration", "simulation_frequency", "policy_frequency", "action", "observation"):
-        if key in scn.env.config:
-            raise ScenarioError(f"env.config.{key}: set by coperc (from frame_rate and "
-                                f"episode_seconds); remove it")
+    _check_env_config(scn)
 
 
 def parse_scenario(data: Any, source: Path | None = None) -> Scenario:
@@ -347,13 +418,61 @@ def parse_scenario(data: Any, source: Path | None = None) -> Scenario:
     return dataclasses.replace(scn, source=source)
 
 
+class _ScenarioLoader(yaml.SafeLoader):
+    """yaml's SafeLoader, except that a key given twice in one mapping is a ScenarioError naming
+    its key path and both lines (SafeLoader silently keeps the last one)."""
+
+    def construct_document(self, node: yaml.Node) -> Any:
+        self._root = node
+        return super().construct_document(node)
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
+        if isinstance(node, yaml.MappingNode):
+            first_line: dict[Any, int] = {}
+            for key_node, _ in node.value:  # the node's own keys; `<<` merges may be overridden
+                if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
+                    continue
+                key = self.construct_object(key_node)
+                line = key_node.start_mark.line + 1
+                if key in first_line:
+                    parent = _node_path(self._root, node, "")
+                    where = f"{parent}.{key}" if parent else str(key)
+                    raise ScenarioError(f"{where}: duplicate key at line {line} (first at line "
+                                        f"{first_line[key]}); expected each key once")
+                first_line[key] = line
+        return super().construct_mapping(node, deep=deep)
+
+
+def _node_path(at: yaml.Node, target: yaml.Node, path: str, seen: set[int] | None = None) -> str | None:
+    """The key path ('' for the document) of node `target` under node `at`, or None if absent."""
+    seen = set() if seen is None else seen
+    if at is target:
+        return path
+    if id(at) in seen:
+        return None
+    seen.add(id(at))
+    if isinstance(at, yaml.MappingNode):
+        children = [(f"{path}.{k.value}" if path else str(k.value), v) for k, v in at.value]
+    elif isinstance(at, yaml.SequenceNode):
+        children = [(f"{path}[{i}]", v) for i, v in enumerate(at.value)]
+    else:
+        return None
+    for child_path, child in children:
+        found = _node_path(child, target, child_path, seen)
+        if found is not None:
+            return found
+    return None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; every problem is a ScenarioError naming the file."""
     path = Path(path)
     if not path.is_file():
         raise ScenarioError(f"{path}: scenario file not found")
     try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_ScenarioLoader)
+    except ScenarioError as exc:
+        raise ScenarioError(f"{path}: {exc}") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""

@@ -92,7 +92,7 @@ def written(tmp_path):
 
 
 def cav_folder(root: Path, vid: int) -> Path:
-    return root / SPLIT / SCENARIO / str(vid)
+    return root / SPLIT / SCENARIO / f"{vid:06d}"  # coperc zero-pads CAV folders to 6 digits
 
 
 # --- writer + loader round trip -----------------------------------------------------------------
@@ -224,7 +224,11 @@ def test_real_opv2v_annotation_loads_to_expected_positions(tmp_path):
     x, y, _ = vehicles_in_ego_frame(ann)[4796]
     assert (x, y) == pytest.approx((-14.326, 4.617), abs=0.01)
     cam = sample["cam_to_ego"][0].double().numpy()
-    assert cam[:3, 3] == pytest.approx((2.492, -0.005, 1.0), abs=0.01)
+    # Samples of real OPV2V are in the frame its maps are a BevGrid in: the vehicle frame moved
+    # half a cell (0.390625 / 2 m) forward and left, so the camera is that much further back and right.
+    half = 0.390625 / 2
+    assert cam[:3, 3] == pytest.approx((2.492 - half, -0.005 - half, 1.0), abs=0.01)
+    assert np.allclose(sample["pose"].numpy(), ann.pose @ ann.bev_to_vehicle)
     # camera0 faces forward: OpenCV z forward, x to the vehicle's right, y down.
     assert np.allclose(cam[:3, 2], [1, 0, 0], atol=0.01)
     assert np.allclose(cam[:3, 0], [0, -1, 0], atol=0.01)

@@ -12,8 +12,15 @@ looking down by p degrees has CARLA pitch -p.
 Cameras: coperc keeps OpenCV camera axes (x right, y down, z forward); a CARLA/UE4 camera looks
 along its own x axis (x forward, y right, z up). `CV_TO_UE4` maps the first into the second.
 
-BEV pictures need no conversion: OPV2V draws column = y_carla / r + W/2 and row = -x / r + H/2
-(forward up, the vehicle's right on the right), which is coperc's BevGrid layout.
+BEV pictures: OPV2V's rasteriser (OpenCDA's map manager) draws with OpenCV, whose integer pixel
+coordinates are pixel centres, at column = y_carla / r + W//2 and row = -x / r + H//2: forward up
+and the vehicle's right on the right, as coperc's BevGrid, but cell (i, j) is centred at
+x = (H//2 - i) r, y_coperc = (W//2 - j) r, half a cell forward and half a cell left of coperc's
+(H/2 - i - 0.5) r, (W/2 - j - 0.5) r for even H and W. No picture is resampled: an OPV2V map is
+exactly a coperc grid centred on a point half a cell forward and left of the vehicle, which
+`opv2v_bev_to_vehicle` gives; the loader (coperc/data/opv2v.py) places real OPV2V samples in that
+frame. Maps coperc writes keep coperc's layout (their yaml has a `bev_grid` key): OpenCOOD, which
+assumes OPV2V's, places their content half a cell forward and left of where it is.
 """
 
 from __future__ import annotations
@@ -88,6 +95,20 @@ def camera_from_carla(cords: Sequence[float]) -> np.ndarray:
 def lidar_to_camera_carla(cords: Sequence[float], lidar_pose: Sequence[float]) -> np.ndarray:
     """OPV2V's camera `extrinsic`: LiDAR coordinates -> camera coordinates, both in CARLA/UE4 axes."""
     return invert(carla_matrix(cords)) @ carla_matrix(lidar_pose)
+
+
+def opv2v_bev_to_vehicle(height: int, width: int, resolution: float) -> np.ndarray:
+    """4x4 transform from the frame in which a real OPV2V BEV map of H x W cells of `resolution`
+    metres is a coperc `BevGrid` (centred there, forward up) to the vehicle frame, coperc axes.
+
+    OPV2V centres cell (i, j) at x = (H//2 - i) r, y = (W//2 - j) r; a BevGrid centred at (dx, dy)
+    puts it at dx + (H/2 - i - 0.5) r, dy + (W/2 - j - 0.5) r; so dx = (H//2 - H/2 + 0.5) r,
+    dy = (W//2 - W/2 + 0.5) r: half a cell forward and left for OPV2V's even 256 x 256 maps.
+    """
+    out = np.eye(4)
+    out[0, 3] = (height // 2 - height / 2.0 + 0.5) * float(resolution)
+    out[1, 3] = (width // 2 - width / 2.0 + 0.5) * float(resolution)
+    return out
 
 
 def kmh_from_mps(speed: float) -> float:

@@ -9,7 +9,14 @@ Layout, one folder per connected vehicle (CAV):
 
 Files keep OPV2V's own conventions (CARLA left-handed frame, degrees, km/h; coperc/data/carla.py
 converts). coperc adds one key real loaders ignore, `bev_grid: {cells: [H, W], resolution: r}`;
-a file without it (real OPV2V) is read as OPV2V's 256 x 256 grid at 0.390625 m.
+a file without it (real OPV2V) is read as OPV2V's 256 x 256 grid at 0.390625 m, whose cells are
+centred half a cell from coperc's (see `Opv2vDataset` and coperc/data/carla.py).
+
+As OpenCOOD/CoBEVT need (they index every CAV by the first CAV folder's timestamps), every
+scenario folder coperc writes holds one fixed set of CAVs at all its timestamps: `coperc dataset`
+starts a new folder (`scenario_part_name`) when the set changes or the traffic resets. CAV folders
+are the ids zero-padded to 6 digits (`cav_folder_name`), so they sort the same as strings and as
+numbers; the loader reads them and real OPV2V's unpadded ones alike.
 
 The loader returns torch tensors in coperc's conventions (DESIGN.md): single-CAV samples from
 `Opv2vDataset`, ego-first groups of CAVs from `Opv2vGroupDataset`. A missing or corrupt file
@@ -24,7 +31,7 @@ import math
 import os
 import re
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable, Literal
 
@@ -40,6 +47,7 @@ from coperc.data.carla import (
     kmh_from_mps,
     lidar_to_camera_carla,
     mps_from_kmh,
+    opv2v_bev_to_vehicle,
     pose_from_carla,
     pose_to_carla,
 )
@@ -82,6 +90,27 @@ def _error(path: Path, reason: str) -> DatasetError:
 def timestamp_name(index: int) -> str:
     """File stem of a frame: the frame index zero-padded to 6 digits, as OPV2V names them."""
     return f"{index:06d}"
+
+
+CAV_FOLDER_DIGITS = 6
+
+
+def cav_folder_name(cav_id: int) -> str:
+    """Folder of a CAV: its id zero-padded to 6 digits, so that folders sort the same as strings
+    (OpenCOOD) and as numbers. ValueError for an id that does not fit (negative or >= 10**6)."""
+    cav_id = int(cav_id)
+    if not 0 <= cav_id < 10 ** CAV_FOLDER_DIGITS:
+        raise ValueError(f"CAV id {cav_id}: expected 0 to {10 ** CAV_FOLDER_DIGITS - 1} for a "
+                         f"{CAV_FOLDER_DIGITS}-digit folder name")
+    return f"{cav_id:0{CAV_FOLDER_DIGITS}d}"
+
+
+def scenario_part_name(base: str, part: int) -> str:
+    """Folder of the `part`-th (from 0) run of frames with one fixed set of CAVs in a scenario:
+    `base` for the first, then `<base>_part0001`, `<base>_part0002`, ... (sorted as written)."""
+    if part < 0:
+        raise ValueError(f"part: expected 0 or more, got {part}")
+    return base if part == 0 else f"{base}_part{part:04d}"
 
 
 # --- writer ------------------------------------------------------------------------------------
@@ -151,7 +180,7 @@ def write_frame(root: str | Path, split: str, scenario_name: str, frame: WorldFr
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
             raise ValueError(f"CAV {cav_id}: images must be (Ncam, H, W, 3) uint8 RGB, "
                              f"got {images.shape} {images.dtype}")
-        folder = Path(root) / split / scenario_name / str(cav_id)
+        folder = Path(root) / split / scenario_name / cav_folder_name(cav_id)
         folder.mkdir(parents=True, exist_ok=True)
         for i, image in enumerate(images):
             _write_png(folder / f"{stem}_camera{i}.png", image[..., ::-1])  # cv2 writes BGR
@@ -165,8 +194,13 @@ def write_frame(root: str | Path, split: str, scenario_name: str, frame: WorldFr
         (folder / f"{stem}.yaml").write_text(text, encoding="utf-8")
 
 
-def write_protocol(root: str | Path, split: str, scenario_name: str, scenario: Scenario) -> Path:
-    """Write `data_protocol.yaml` describing a scenario folder; returns its path."""
+def write_protocol(root: str | Path, split: str, scenario_name: str, scenario: Scenario,
+                   cav_ids: tuple[int, ...] | None = None) -> Path:
+    """Write `data_protocol.yaml` describing a scenario folder; returns its path.
+
+    cav_ids: the fixed set of CAVs the folder holds (recorded, and counted as `cavs`); None
+    records the scenario's cavs.count only.
+    """
     cams = scenario.cameras
     doc = {
         "format": "OPV2V camera track, written by coperc (simulated with highway-env, not CARLA)",
@@ -176,7 +210,11 @@ def write_protocol(root: str | Path, split: str, scenario_name: str, scenario: S
         "seed": int(scenario.seed),
         "frame_rate_hz": int(scenario.frame_rate),
         "timestamps": "simulated frame index, zero-padded to 6 digits",
-        "cavs": int(scenario.cavs.count),
+        "cavs": int(scenario.cavs.count) if cav_ids is None else len(cav_ids),
+        **({} if cav_ids is None else {
+            "cav_ids": [int(c) for c in sorted(cav_ids)],
+            "cav_folders": f"the CAV id zero-padded to {CAV_FOLDER_DIGITS} digits; the same CAVs at "
+                           "every timestamp of this folder"}),
         "comm_range_m": float(scenario.comm.range_m),
         "cameras": [{"file": f"camera{i}", "name": m.name, "width": int(cams.width),
                      "height": int(cams.height), "fov_deg": float(cams.fov_deg)}
@@ -213,6 +251,9 @@ class Opv2vAnnotation:
 
     pose: (4, 4) vehicle-to-world.  intrinsics: (Ncam, 3, 3).  cam_to_vehicle: (Ncam, 4, 4),
     OpenCV camera axes.  lidar_to_vehicle: (4, 4).  speed: m/s.  vehicles: id -> VehicleBox.
+    bev_to_vehicle: (4, 4) from the frame the BEV maps are a `BevGrid` of (centred there) to the
+    vehicle frame: identity for coperc's files, half a cell forward and left for real OPV2V's
+    (`carla.opv2v_bev_to_vehicle`).
     """
 
     path: Path
@@ -223,6 +264,12 @@ class Opv2vAnnotation:
     lidar_to_vehicle: np.ndarray
     grid: BevGrid
     vehicles: dict[int, VehicleBox]
+    bev_to_vehicle: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    @property
+    def bev_pose(self) -> np.ndarray:
+        """(4, 4) BEV-frame-to-world: `pose` moved to the centre of the BEV grid."""
+        return self.pose @ self.bev_to_vehicle
 
 
 def _lookup(doc: dict, key: str, path: Path) -> Any:
@@ -317,14 +364,19 @@ def read_annotation(path: str | Path) -> Opv2vAnnotation:
         intrinsics.append(_numbers(_lookup(doc, f"{key}.intrinsic", path), f"{key}.intrinsic", (3, 3), path))
         cam_to_vehicle.append(world_to_vehicle @ camera_from_carla(cords))
     speed = _numbers(_lookup(doc, "ego_speed", path), "ego_speed", (), path)
+    grid = _grid(doc, path)
+    # Without `bev_grid` the maps are real OPV2V's, drawn with cell centres half a cell from coperc's.
+    bev_to_vehicle = (np.eye(4) if "bev_grid" in doc
+                      else opv2v_bev_to_vehicle(grid.height, grid.width, grid.resolution))
     return Opv2vAnnotation(
         path=path, pose=pose, speed=mps_from_kmh(float(speed)), intrinsics=np.stack(intrinsics),
         cam_to_vehicle=np.stack(cam_to_vehicle), lidar_to_vehicle=world_to_vehicle @ pose_from_carla(lidar),
-        grid=_grid(doc, path), vehicles=_vehicles(doc, path))
+        grid=grid, vehicles=_vehicles(doc, path), bev_to_vehicle=bev_to_vehicle)
 
 
 def vehicles_in_ego_frame(annotation: Opv2vAnnotation) -> dict[int, tuple[float, float, float]]:
-    """Vehicle id -> (x, y, yaw) of its box centre in the annotating CAV's vehicle frame."""
+    """Vehicle id -> (x, y, yaw) of its box centre in the annotating CAV's vehicle frame (not the
+    BEV frame: for real OPV2V, subtract `bev_to_vehicle`'s half cell to place them on its maps)."""
     to_ego = invert(annotation.pose)
     out = {}
     for vid, box in annotation.vehicles.items():
@@ -404,8 +456,15 @@ class Opv2vDataset(Dataset):
       with image_size);  cam_to_ego (Ncam, 4, 4) float32, OpenCV camera axes -> this CAV's
       vehicle frame;  bev (3, Hb, Wb) float32 (vehicle, drivable, lane);  visibility,
       visibility_corp (Hb, Wb) float32;  pose (4, 4) float64 vehicle-to-world (coperc world);
-      scenario (str), cav_id (int), timestamp (int).
+      scenario (str), cav_id (int, whether its folder is zero-padded or not), timestamp (int).
     Label pixels > 0 are 1. Indexing lists folders only; files are read when an item is asked for.
+
+    The maps are a `BevGrid` centred on the origin of the sample's "vehicle frame" (cam_to_ego,
+    pose, agent_to_ego all use it). For coperc's files that is the vehicle frame itself. Real
+    OPV2V maps centre their cells half a cell forward and left of coperc's, so for them that
+    frame is the vehicle frame moved by that half cell (`Opv2vAnnotation.bev_to_vehicle`, 0.195 m
+    each way on OPV2V's grid): the pixels stay as OPV2V drew them, and every cell lies where
+    coperc's grid geometry says it does.
 
     on_error: "fail" raises DatasetError on a bad sample; "skip" warns (DatasetWarning), records
     the file in `skipped` and returns the next good sample instead. With DataLoader workers
@@ -476,16 +535,18 @@ class Opv2vDataset(Dataset):
                 image = cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
             images.append(np.ascontiguousarray(image))
             intrinsics.append(k)
+        # The maps are a BevGrid centred on the BEV frame (the vehicle frame except for real OPV2V).
+        cam_to_ego = invert(ann.bev_to_vehicle) @ ann.cam_to_vehicle
         bev = np.stack([_read_mask(key.png(name), ann.grid) for name in BEV_FILES])
         vis, corp = (_read_mask(key.png(name), ann.grid) for name in VISIBILITY_FILES)
         return {
             "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0),
             "intrinsics": torch.from_numpy(np.stack(intrinsics)).float(),
-            "cam_to_ego": torch.from_numpy(ann.cam_to_vehicle).float(),
+            "cam_to_ego": torch.from_numpy(cam_to_ego).float(),
             "bev": torch.from_numpy(bev).float(),
             "visibility": torch.from_numpy(vis).float(),
             "visibility_corp": torch.from_numpy(corp).float(),
-            "pose": torch.from_numpy(ann.pose.copy()),
+            "pose": torch.from_numpy(ann.bev_pose),
             "scenario": key.scenario,
             "cav_id": key.cav_id,
             "timestamp": int(key.timestamp),
@@ -526,7 +587,7 @@ class Opv2vDataset(Dataset):
             except DatasetError as exc:
                 self._record(exc)
                 continue
-            distance = math.hypot(*(ann.pose[:2, 3] - ego_pose[:2, 3]))
+            distance = math.hypot(*(ann.bev_pose[:2, 3] - ego_pose[:2, 3]))
             if distance <= self.comm_range_m:
                 candidates.append((distance, key.cav_id, key, ann))
         for _, _, key, ann in sorted(candidates, key=lambda c: c[:2]):
