@@ -9,8 +9,9 @@ import argparse
 import dataclasses
 import sys
 import time
+from collections import Counter
 
-from coperc.comm.bus import Bus, BusError, keys
+from coperc.comm.bus import BusError, keys
 from coperc.config import load_scenario
 from coperc.models.checkpoint import CheckpointError, load
 from coperc.runtime import protocol
@@ -28,8 +29,28 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def in_window(index: int, done: int, frames: int) -> bool:
+    """Whether world frame `index` is one this vehicle can take next: after `done` (the newest it
+    has finished), at most FRAME_WINDOW frames on, and one of the run's `frames`."""
+    return done < index <= min(done + protocol.FRAME_WINDOW, frames - 1)
+
+
+def _ended(items: list, frames: int, done: int, dropped: Counter) -> bool:
+    """Whether one of the messages on the end key is the world's plausible end signal; count the rest."""
+    ended = False
+    for item in items:
+        try:
+            protocol.parse_end(item.payload, frames=frames, done=done)
+            ended = True
+        except protocol.ProtocolError as exc:
+            dropped[exc.code] += 1
+            print(f"vehicle: dropped an end signal ({exc.code}): {exc}", file=sys.stderr)
+    return ended
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    protocol.stop_on_signals()
     protocol.set_up_model_process(args.threads)
     scn = load_scenario(args.scenario)
     if args.seed is not None:
@@ -37,26 +58,32 @@ def main(argv: list[str] | None = None) -> int:
     is_ego = args.every_ego or args.slot == scn.cavs.ego
     node = VehicleNode(scn, load(args.checkpoint or checkpoint_of(scn)), args.run, args.slot, send_own=is_ego,
                        send_levels=args.every_ego or not is_ego)
-    with Bus(protocol.bus_config(args)) as bus:
+    with protocol.open_bus(args) as bus:
         frames = bus.subscribe(keys.world(args.run), maxsize=protocol.PIPELINE_DEPTH + 8, on_full="drop_newest")
         ended = bus.subscribe(protocol.end_key(args.run), maxsize=4)
         bus.declare_liveliness("vehicle", args.slot)
         report_key = protocol.vehicle_report_key(args.run, args.slot)
-        done, bad = -1, 0
+        done, dropped = -1, Counter()
         while done < args.frames - 1:
             item = frames.get(timeout=1.0)
             if item is None:
-                if ended.drain() or ("world", "0") not in bus.alive_agents("world"):
+                if _ended(ended.drain(), args.frames, done, dropped) or ("world", "0") not in bus.alive_agents("world"):
                     break
                 continue
             try:
                 frame = decode_frame(item.payload)
             except StateError as exc:
-                bad += 1
+                dropped["world_state"] += 1
                 print(f"vehicle {args.slot}: dropped a world message: {exc}", file=sys.stderr)
                 continue
+            if not in_window(frame.index, done, args.frames):
+                dropped["frame_window"] += 1
+                print(f"vehicle {args.slot}: dropped world frame {frame.index} (finished {done} of {args.frames})",
+                      file=sys.stderr)
+                continue
             out = node.step(frame)
-            report = {"frame": frame.index, "slot": args.slot, "cav": None, "messages": 0, "bad_world": bad}
+            report = {"frame": frame.index, "slot": args.slot, "cav": None, "messages": 0,
+                      "bad_world": dropped["world_state"] + dropped["frame_window"], "dropped": dict(dropped)}
             if out is not None:
                 t0 = time.perf_counter()
                 for kind, level, data in out.messages:
@@ -78,3 +105,6 @@ if __name__ == "__main__":
     except (BusError, CheckpointError) as exc:
         print(f"vehicle: {exc}", file=sys.stderr)
         sys.exit(2)
+    except protocol.Stopped as why:
+        print(f"vehicle: stopped ({why})", file=sys.stderr)
+        sys.exit(143)

@@ -204,12 +204,15 @@ def cmd_run(args: argparse.Namespace) -> int:
     scn = _load(args.scenario)
     if args.seed is not None:
         scn = dataclasses.replace(scn, seed=args.seed)
-    signal.signal(signal.SIGTERM, _interrupt)  # a terminated `coperc run` stops its agents too
+    # a terminated `coperc run`, or one whose terminal closed (SIGHUP), stops its agents as Ctrl-C does
+    signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGHUP, _interrupt)
     out = Path(args.out) if args.out else Path("runs") / f"{scn.name}-{time.strftime('%Y%m%d-%H%M%S')}"
     bar = ProgressBar(args.frames, f"run {scn.name}", unit="frames")
     try:
         report = run(scn, args.scenario, out, args.frames, connect=args.connect, threads=args.threads,
-                     every_ego=args.every_ego, on_progress=lambda d, t: bar.update(d))
+                     every_ego=args.every_ego, on_progress=lambda d, t: bar.update(d), force=args.force,
+                     authenticate=not args.no_auth)
     except (RunError, CheckpointError, BusError) as exc:
         raise UserError(str(exc)) from None
     finally:
@@ -228,6 +231,18 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
     module = importlib.import_module(f"agents.{args.role}")
     return module.main(args.agent_args)
+
+
+def cmd_router(args: argparse.Namespace) -> int:
+    """Open a Zenoh router (the library's router mode) for agents on several machines."""
+    from coperc.comm.bus import BusError
+    from coperc.comm.router import serve
+
+    try:
+        serve(args.listen or ["tcp/0.0.0.0:7447"], args.zenoh_config)
+    except BusError as exc:
+        raise UserError(str(exc)) from None
+    return 0
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -456,6 +471,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="torch threads per agent process (default 1: the agents outnumber the cores)")
     p.add_argument("--every-ego", action="store_true",
                    help="score every CAV as ego in turn, figures pooled (default: only the scenario's cavs.ego)")
+    p.add_argument("--force", action="store_true",
+                   help="reuse a non-empty --out folder, replacing the files of the run that was there")
+    p.add_argument("--no-auth", action="store_true",
+                   help="do not sign messages with a per-run secret (by default every agent drops, and the "
+                        "ego counts, messages not from the run's own agents: docs/security.md)")
     p.set_defaults(run=cmd_run)
 
     p = sub.add_parser("agent", help="start one agent (world, vehicle or ego) by hand",
@@ -465,6 +485,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("role", choices=("world", "vehicle", "ego"), help="which agent")
     p.add_argument("agent_args", nargs=argparse.REMAINDER, help="the agent's own arguments")
     p.set_defaults(run=cmd_agent)
+
+    p = sub.add_parser("router", help="open a Zenoh router for a run spread over several machines",
+                       description="Open a Zenoh router with the eclipse-zenoh library's router mode (no "
+                                   "zenohd needed). Agents on any machine join it with --connect "
+                                   "tcp/HOST:PORT --client; runs stay apart by their run id. Runs until "
+                                   "Ctrl-C. Authentication and TLS: Zenoh's own keys in --zenoh-config "
+                                   "(docs/security.md).")
+    p.add_argument("--listen", action="append", metavar="ENDPOINT",
+                   help="endpoint to listen on, repeatable (default tcp/0.0.0.0:7447)")
+    p.add_argument("--zenoh-config", default=None, metavar="FILE",
+                   help="a Zenoh JSON5 config read first (auth, TLS, access control); --listen is set on top")
+    p.set_defaults(run=cmd_router)
 
     p = sub.add_parser("bench", help="print figures: model latency (model) or the cooperative benchmark (coop)",
                        description="Benchmarks that print figures. `coperc bench model`: CPU latency and "

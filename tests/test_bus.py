@@ -288,3 +288,49 @@ def test_close_is_idempotent_and_final():
     assert bus.closed
     with pytest.raises(BusError, match="closed"):
         bus.put(keys.world("solo"), b"x")
+
+
+def test_a_run_secret_drops_forged_and_moved_samples_and_counts_them():
+    from coperc.comm.bus import STAMP, auth_tag, new_secret
+
+    secret = new_secret()
+    hub = BusConfig.hub("auth")
+    key, other = keys.payload("auth", 1, "confidence"), keys.payload("auth", 2, "confidence")
+    with Bus(hub, secret=secret) as ego, Bus(BusConfig.member("auth", hub.hub_endpoint), secret=secret) as peer, \
+            Bus(BusConfig.member("auth", hub.hub_endpoint)) as forger, \
+            Bus(BusConfig.member("auth", hub.hub_endpoint), secret=new_secret()) as stranger:
+        sub = ego.subscribe(keys.payload("auth"), maxsize=16)
+        for bus in (peer, forger, stranger):
+            assert bus.publisher(key).wait_for_subscribers(1, timeout=DEADLINE) == 1
+        peer.put(key, b"genuine")
+        forger.put(key, b"no tag")                       # an open bus's put: stamp only
+        stranger.put(key, b"wrong secret")
+        # a genuine tag replayed on another key (or with another payload) does not verify
+        stamp = STAMP.pack(b"CPT1", 0, time.time())
+        zpub = forger._session.declare_publisher(other)
+        zpub.put(b"genuine", attachment=stamp + auth_tag(secret, key, stamp, b"genuine"))
+        zpub.put(b"changed", attachment=stamp + auth_tag(secret, other, stamp, b"genuine"))
+        zpub.put(b"genuine", attachment=stamp + auth_tag(secret, other, stamp, b"genuine"))  # valid: kept
+        got, deadline = [], time.monotonic() + DEADLINE
+        while len(got) < 2 and time.monotonic() < deadline:
+            item = sub.get(timeout=0.2)
+            if item is not None:
+                got.append((item.key, item.payload))
+        time.sleep(0.3)
+        got += [(i.key, i.payload) for i in sub.drain()]
+        assert got == [(key, b"genuine"), (other, b"genuine")]
+        assert sub.stats.unauthenticated == 4 and ego.unauthenticated == 4
+        zpub.undeclare()
+
+
+def test_run_secret_from_the_environment():
+    from coperc.comm.bus import SECRET_ENV, secret_from_env
+
+    assert secret_from_env({}) is None
+    assert secret_from_env({SECRET_ENV: "ab" * 32}) == bytes([0xAB]) * 32
+    with pytest.raises(BusError, match="hexadecimal"):
+        secret_from_env({SECRET_ENV: "not hex"})
+    with pytest.raises(BusError, match="16 to 64 bytes"):
+        secret_from_env({SECRET_ENV: "ab" * 4})
+    with pytest.raises(BusError, match="16 to 64 bytes"):
+        Bus(BusConfig.hub("short"), secret=b"x")

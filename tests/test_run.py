@@ -22,7 +22,7 @@ import pytest
 import torch
 import yaml
 
-from coperc.comm.bus import Bus, BusConfig, free_port
+from coperc.comm.bus import Bus, BusConfig, free_port, keys
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import PayloadKind, encode_message
 from coperc.config import FEATURE_LEVEL, load_scenario
@@ -224,3 +224,134 @@ def test_bad_checkpoint_is_reported_before_any_process_starts(tmp_path):
     with pytest.raises(RunError, match="stranger.pt: strategy 'attfuse' was trained on the features of another"):
         run(other, str(scenario), tmp_path / "never", frames=2)
     assert not (tmp_path / "never").exists()
+
+
+def test_a_run_through_coperc_router_equals_the_embedded_bus(tmp_path):
+    """Two client sessions (the run's agents all join as clients) meet only through `coperc router`."""
+    import subprocess
+    import sys
+
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    scn = load_scenario(scenario)
+    port = free_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    router = subprocess.Popen([sys.executable, "-m", "coperc.cli", "router", "--listen", endpoint],
+                              stdout=subprocess.PIPE, text=True)
+    try:
+        assert "listening on " + endpoint in router.stdout.readline()
+        routed = run(scn, str(scenario), tmp_path / "routed", frames=3, connect=endpoint)
+        embedded = run(scn, str(scenario), tmp_path / "embedded", frames=3)
+    finally:
+        router.terminate()
+        router.wait(timeout=30)
+    first, second = (json.loads((r.parent / "results.json").read_text()) for r in (routed, embedded))
+    assert _without_wall_clock(first)["results"] == _without_wall_clock(second)["results"]
+
+
+def test_router_refuses_bad_endpoints_and_config_files(tmp_path, capsys):
+    from coperc.cli import main
+
+    assert main(["router", "--listen", "127.0.0.1:7447"]) == 2
+    assert "must look like tcp/HOST:PORT" in capsys.readouterr().err
+    assert main(["router", "--listen", "tcp/127.0.0.1:0", "--zenoh-config", str(tmp_path / "none.json5")]) == 2
+    assert "no such Zenoh config file" in capsys.readouterr().err
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    assert main(["router", "--listen", "tcp/127.0.0.1:0", "--zenoh-config", str(bad)]) == 2
+    assert "not a valid Zenoh config" in capsys.readouterr().err
+
+
+def test_forged_maps_on_an_authenticated_run_are_dropped_and_counted(tmp_path):
+    """A process on the bus republishes every CAV's map as all ones with a valid header and CRC:
+    the run's secret makes the ego drop each, so its figures equal those of an undisturbed run."""
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    scn = load_scenario(scenario)
+    frames, run_id, port = 6, secrets.token_hex(4), free_port()
+    outcome: dict[str, object] = {}
+    thread = threading.Thread(target=lambda: outcome.setdefault(
+        "report", run(scn, str(scenario), tmp_path / "forged", frames=frames, run_id=run_id, port=port)))
+    thread.start()
+    ones = np.ones((3, 32, 32), np.float32)
+    forged = 0
+    member = dataclasses.replace(BusConfig.member(run_id, f"tcp/127.0.0.1:{port}"), connect_timeout_s=120)
+    with Bus(member) as bus:     # no secret: it hears everything, and signs nothing
+        world = bus.subscribe(keys.world(run_id), maxsize=64)
+        seen, deadline = set(), time.monotonic() + 240
+        while len(seen) < frames and thread.is_alive() and time.monotonic() < deadline:
+            item = world.get(timeout=0.5)
+            if item is None:
+                continue
+            frame = decode_frame(item.payload)
+            seen.add(frame.index)
+            for cav in frame.cav_ids:
+                for level in ("L0", "L1"):
+                    msg = encode_message(run=run_id, sender=cav, frame=frame.index, capture_time=frame.time,
+                                         pose=(0.0, 0.0, 0.0), kind=PayloadKind.CONFIDENCE,
+                                         codec=CodecSpec(ValueCodec.FLOAT32), shape=ones.shape,
+                                         body=encode(ones, CodecSpec(ValueCodec.FLOAT32)))
+                    bus.put(protocol.payload_key(run_id, cav, PayloadKind.CONFIDENCE, level), msg)
+                    forged += 1
+    thread.join(timeout=300)
+    clean = run(scn, str(scenario), tmp_path / "clean", frames=frames)
+    attacked, calm = (json.loads((r.parent / "results.json").read_text()) for r in (outcome["report"], clean))
+    assert forged >= 2 * frames
+    assert attacked["bus"]["authenticated"] and attacked["bus"]["malformed_by_reason"]["unauthenticated"] > 0
+    assert attacked["results"] == calm["results"]
+
+
+def test_a_closed_terminal_stops_every_agent_and_keeps_the_frames_scored(tmp_path):
+    """SIGHUP to `coperc run`: its agents stop (none is left running), results.json holds the
+    frames scored so far, marked incomplete, and the report says so."""
+    import subprocess
+    import sys
+
+    scenario = tiny_scenario(tmp_path, cavs=2)
+    out = tmp_path / "hup"
+    cli = subprocess.Popen([sys.executable, "-m", "coperc.cli", "run", str(scenario), "--frames", "200",
+                            "--out", str(out)], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                           start_new_session=True)
+    results, deadline = out / "results.json", time.monotonic() + 240
+    while time.monotonic() < deadline and cli.poll() is None:
+        if results.is_file() and json.loads(results.read_text())["frames_done"] >= 2:
+            break
+        time.sleep(0.2)
+    cli.send_signal(signal.SIGHUP)
+    assert cli.wait(timeout=60) == 130, cli.stderr.read()
+
+    def agents_left() -> list[int]:
+        left = []
+        for entry in Path("/proc").iterdir():
+            try:
+                argv = (entry / "cmdline").read_bytes()
+            except OSError:
+                continue
+            if entry.name.isdigit() and b"agents." in argv and str(scenario).encode() in argv:
+                left.append(int(entry.name))
+        return left
+
+    deadline = time.monotonic() + 10
+    while agents_left() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert agents_left() == []
+    partial = json.loads(results.read_text())
+    assert partial["complete"] is False and 2 <= partial["frames_done"] < 200
+    assert {r["strategy"] for r in partial["results"]} == set(load_scenario(scenario).fusion.strategies)
+    assert "Incomplete run" in (out / "report.md").read_text()
+
+
+def test_a_used_run_folder_is_refused_unless_forced(tmp_path):
+    from coperc.runtime.run import prepare_out
+
+    out = tmp_path / "used"
+    prepare_out(out, force=False)                       # absent: fine
+    (out / "plots").mkdir(parents=True)
+    (out / "report.md").write_text("# an earlier run\n")
+    (out / "plots" / "iou_vs_bandwidth.png").write_bytes(b"png")
+    (out / "notes.txt").write_text("mine")
+    with pytest.raises(RunError, match="not empty.*--force"):
+        prepare_out(out, force=False)
+    prepare_out(out, force=True)
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]   # only the run's own files go
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(RunError, match="not a folder"):
+        prepare_out(tmp_path / "file", force=True)

@@ -14,6 +14,10 @@ What it adds to plain Zenoh (docs/bus.md has the full story):
   sequence number, send wall time); every received sample records its receive wall and
   monotonic time. One-way latency = receive wall time - send wall time (meaningful when both
   ends share a clock, i.e. one machine). The wire header is untouched.
+- Authentication: a `Bus` given a run secret appends a 32-byte keyed BLAKE2b tag over the key
+  expression, the stamp and the payload to every put's attachment, and its subscriptions drop
+  (and count in `stats.unauthenticated`) every sample without a valid tag, before anyone sees
+  it. Liveliness tokens carry no payload and are not authenticated (docs/security.md).
 
 Callbacks run on a Zenoh thread: they must be quick and must not call the bus; use the
 bounded queue of a `Subscription` (`get(timeout)`) to do real work on your own thread.
@@ -22,10 +26,14 @@ bounded queue of a `Subscription` (`get(timeout)`) to do real work on your own t
 from __future__ import annotations
 
 import binascii
+import hashlib
+import hmac
 import itertools
+import os
 import json
 import queue
 import re
+import secrets
 import socket
 import struct
 import threading
@@ -36,7 +44,8 @@ from dataclasses import asdict, dataclass
 import zenoh
 
 __all__ = ["BusError", "BusTimeout", "BusConfig", "free_port", "keys", "Received", "LivenessEvent",
-           "SubscriptionStats", "Subscription", "Publisher", "Bus", "STAMP", "DEFAULT_MAX_MESSAGE_BYTES"]
+           "SubscriptionStats", "Subscription", "Publisher", "Bus", "STAMP", "DEFAULT_MAX_MESSAGE_BYTES",
+           "SECRET_ENV", "new_secret", "secret_from_env", "auth_tag"]
 
 _NAME = re.compile(r"[A-Za-z0-9_-]{1,16}")
 _PART = re.compile(r"[A-Za-z0-9_.-]+")
@@ -49,6 +58,39 @@ DEFAULT_MAX_MESSAGE_BYTES = 64 << 20
 STAMP = struct.Struct("<4sQd")
 """The attachment of every put: b"CPT1", publisher sequence number (from 0), send time.time()."""
 _STAMP_MAGIC = b"CPT1"
+TAG_BYTES = 32
+"""Length of the authentication tag that follows STAMP in the attachment of an authenticated put."""
+SECRET_ENV = "COPERC_RUN_SECRET"
+"""Environment variable holding a run's secret in hex: `coperc run` sets it for its agents."""
+
+
+def new_secret() -> bytes:
+    """A fresh 32-byte run secret."""
+    return secrets.token_bytes(32)
+
+
+def secret_from_env(environ: dict[str, str] | None = None) -> bytes | None:
+    """The run secret in $COPERC_RUN_SECRET (hex), None if unset; BusError if it is not 16 to 64 hex bytes."""
+    text = (os.environ if environ is None else environ).get(SECRET_ENV)
+    if not text:
+        return None
+    try:
+        secret = bytes.fromhex(text.strip())
+    except ValueError:
+        raise BusError(f"${SECRET_ENV} must be hexadecimal") from None
+    if not 16 <= len(secret) <= 64:
+        raise BusError(f"${SECRET_ENV} must hold 16 to 64 bytes (32 to 128 hex digits), got {len(secret)}")
+    return secret
+
+
+def auth_tag(secret: bytes, key: str, stamp: bytes, payload: bytes | bytearray | memoryview) -> bytes:
+    """Keyed BLAKE2b (a MAC by construction, faster than HMAC-SHA256) over key, stamp and payload."""
+    mac = hashlib.blake2b(key=secret, digest_size=TAG_BYTES, person=b"coperc-bus-v1")
+    mac.update(key.encode())
+    mac.update(b"\0")
+    mac.update(stamp)
+    mac.update(payload)
+    return mac.digest()
 
 
 class BusError(RuntimeError):
@@ -289,6 +331,8 @@ class SubscriptionStats:
     """Exceptions raised by the user callback (swallowed: a callback must never kill Zenoh)."""
     bytes: int = 0
     """Payload bytes accepted."""
+    unauthenticated: int = 0
+    """Samples without a valid authentication tag on a bus that has a run secret, dropped."""
 
 
 class Subscription:
@@ -363,8 +407,11 @@ class Publisher:
         self.bus._check_open()
         seq = next(self._seq)
         payload = bytes(data) if isinstance(data, memoryview) else data
-        if stamp:
-            self._pub.put(payload, attachment=STAMP.pack(_STAMP_MAGIC, seq, time.time()))
+        secret = self.bus.secret
+        if stamp or secret is not None:
+            header = STAMP.pack(_STAMP_MAGIC, seq, time.time())
+            tag = auth_tag(secret, self.key, header, payload) if secret is not None else b""
+            self._pub.put(payload, attachment=header + tag)
         else:
             self._pub.put(payload)
         self.sent += 1
@@ -389,12 +436,18 @@ class Publisher:
                 pass
 
 
-def _stamp_of(sample: zenoh.Sample) -> tuple[int | None, float | None]:
-    att = sample.attachment
-    if att is None or len(att) != STAMP.size:
+def _stamp_of(attachment: bytes | None) -> tuple[int | None, float | None]:
+    if attachment is None or len(attachment) < STAMP.size:
         return None, None
-    magic, seq, sent = STAMP.unpack(att.to_bytes())
+    magic, seq, sent = STAMP.unpack(attachment[:STAMP.size])
     return (seq, sent) if magic == _STAMP_MAGIC else (None, None)
+
+
+def _authentic(secret: bytes, key: str, attachment: bytes | None, payload: bytes) -> bool:
+    if attachment is None or len(attachment) != STAMP.size + TAG_BYTES:
+        return False
+    stamp, tag = attachment[:STAMP.size], attachment[STAMP.size:]
+    return hmac.compare_digest(tag, auth_tag(secret, key, stamp, payload))
 
 
 # --- the bus ----------------------------------------------------------------------------------
@@ -404,13 +457,19 @@ class Bus:
 
     `max_message_bytes` caps every subscription of this bus: a larger sample is counted in
     `Subscription.stats.oversized` (and `Bus.oversized`) and dropped before its bytes are copied.
+    `secret` (16 to 64 bytes, the run's, never sent on the bus): every put is tagged with it and
+    every subscription drops samples whose tag is missing or wrong (`stats.unauthenticated`).
     """
 
-    def __init__(self, config: BusConfig, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES) -> None:
+    def __init__(self, config: BusConfig, *, max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES,
+                 secret: bytes | None = None) -> None:
         if not isinstance(config, BusConfig):
             raise BusError(f"expected a BusConfig, got {type(config).__name__}")
         if max_message_bytes < 1:
             raise BusError("max_message_bytes must be >= 1")
+        if secret is not None and not 16 <= len(secret) <= 64:
+            raise BusError(f"a run secret must be 16 to 64 bytes, got {len(secret)}")
+        self.secret = None if secret is None else bytes(secret)
         self.config = config
         self.run_id = config.run_id
         self.max_message_bytes = int(max_message_bytes)
@@ -487,6 +546,11 @@ class Bus:
     def oversized(self) -> int:
         """Oversized samples dropped over all subscriptions."""
         return sum(s.stats.oversized for s in self._subscriptions)
+
+    @property
+    def unauthenticated(self) -> int:
+        """Samples without a valid tag dropped over all subscriptions (always 0 without a secret)."""
+        return sum(s.stats.unauthenticated for s in self._subscriptions)
 
     # publishing
     def publisher(self, key: str) -> Publisher:
@@ -569,7 +633,7 @@ class Bus:
         if callback is None and maxsize < 1:
             raise BusError("a queued subscription needs maxsize >= 1")
         sub = Subscription(key_expr, 0 if callback is not None else maxsize, on_full)
-        cap, stats, lock = self.max_message_bytes, sub.stats, sub._lock
+        cap, stats, lock, secret = self.max_message_bytes, sub.stats, sub._lock, self.secret
 
         def on_sample(sample: zenoh.Sample) -> None:
             now, mono = time.time(), time.monotonic()
@@ -579,8 +643,14 @@ class Bus:
                 with lock:
                     stats.oversized += 1
                 return
-            seq, sent = _stamp_of(sample)
-            item = Received(str(sample.key_expr), payload.to_bytes(), now, mono, seq, sent)
+            key, data = str(sample.key_expr), payload.to_bytes()
+            attachment = None if sample.attachment is None else sample.attachment.to_bytes()
+            if secret is not None and not _authentic(secret, key, attachment, data):
+                with lock:
+                    stats.unauthenticated += 1
+                return
+            seq, sent = _stamp_of(attachment)
+            item = Received(key, data, now, mono, seq, sent)
             with lock:
                 stats.received += 1
                 stats.bytes += n

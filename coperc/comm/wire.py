@@ -33,8 +33,8 @@ HEADER_SIZE = HEADER.size
 _CRC_OFFSET = HEADER_SIZE - 4  # the header CRC covers every header byte before it
 
 ERROR_CODES = ("truncated", "bad_magic", "bad_version", "bad_header_checksum", "wrong_run", "bad_enum",
-               "bad_field", "bad_shape", "too_large", "bad_length", "checksum_mismatch", "bad_body",
-               "bad_values")
+               "bad_field", "bad_shape", "wrong_shape", "wrong_dtype", "too_large", "bad_length",
+               "checksum_mismatch", "bad_body", "bad_values")
 
 
 class PayloadKind(enum.IntEnum):
@@ -103,6 +103,55 @@ def check_shape(kind: PayloadKind, shape: Sequence[int]) -> tuple[int, ...]:
     return shape
 
 
+@dataclass(frozen=True)
+class PayloadLimits:
+    """The exact payloads one run carries, derived from its scenario and model: a receiver that
+    passes them to `decode_message` refuses anything else from the header alone, before a body
+    byte is read, so that no small message can make it allocate more than the run's own
+    payloads take.
+
+    grid: (H, W) of the BEV maps; max_candidates: the most candidates a vehicle sends (the
+    scenario's samples; a tight budget sends fewer); features: (C, h, w) of the model's BEV
+    features, None when the run sends none; dtypes: the decoded dtypes senders use.
+    """
+
+    grid: tuple[int, int]
+    max_candidates: int
+    features: tuple[int, int, int] | None = None
+    dtypes: frozenset[DType] = frozenset({DType.FLOAT32})
+
+    def expected(self, kind: PayloadKind) -> str:
+        """The shape(s) this run's `kind` payloads have, in words."""
+        h, w = self.grid
+        if kind is PayloadKind.CONFIDENCE:
+            return f"3 x {h} x {w}"
+        if kind is PayloadKind.CANDIDATES:
+            return f"1..{self.max_candidates} x 3 x {h} x {w}"
+        return "none" if self.features is None else " x ".join(map(str, self.features))
+
+    def check(self, kind: PayloadKind, shape: tuple[int, ...], dtype: DType = DType.FLOAT32) -> None:
+        """Raise WireError('wrong_shape' or 'wrong_dtype') unless this run sends such a payload."""
+        h, w = self.grid
+        if kind is PayloadKind.CONFIDENCE:
+            ok = shape == (3, h, w)
+        elif kind is PayloadKind.CANDIDATES:
+            ok = len(shape) == 4 and 1 <= shape[0] <= self.max_candidates and shape[1:] == (3, h, w)
+        else:
+            ok = self.features is not None and shape == tuple(self.features)
+        if not ok:
+            raise WireError("wrong_shape", f"{kind.name.lower()} of shape {shape}; this run's are "
+                                           f"{self.expected(kind)}")
+        if dtype not in self.dtypes:
+            raise WireError("wrong_dtype", f"{kind.name.lower()} decodes to {dtype.name.lower()}; this run "
+                                           f"sends {sorted(d.name.lower() for d in self.dtypes)}")
+
+    @property
+    def max_elements(self) -> int:
+        """The most elements any payload of the run has."""
+        h, w = self.grid
+        return max(3 * h * w * self.max_candidates, math.prod(self.features) if self.features else 0)
+
+
 def _check_body_length(codec: CodecSpec, shape: tuple[int, ...], n: int) -> None:
     lo, hi = body_size_bounds(codec, shape)
     if not lo <= n <= hi:
@@ -129,11 +178,12 @@ def encode_message(*, run: str, sender: int, frame: int, capture_time: float,
 
 
 def decode_message(data: bytes | bytearray | memoryview, *, expected_run: str, max_body_bytes: int,
-                   max_elements: int = MAX_ELEMENTS) -> Message:
+                   max_elements: int = MAX_ELEMENTS, limits: PayloadLimits | None = None) -> Message:
     """Validate and decode one message; raise WireError (with `.code`) if it must be dropped.
 
     Checks, in order: header length, magic, version, header checksum, run, enums, shape
-    (against the kind, and at most `max_elements` decoded elements), body byte count (at most
+    (against the kind, against the run's exact `limits` when given, and at most `max_elements`
+    decoded elements), body byte count (at most
     `max_body_bytes`, within the codec's bounds for the shape, equal to what arrived), body
     checksum, the body's own structure, and finally that values are finite (and confidences
     within [0, 1] give or take codec rounding). Nothing larger than these caps is allocated.
@@ -167,6 +217,8 @@ def decode_message(data: bytes | bytearray | memoryview, *, expected_run: str, m
     shape = check_shape(kind, dims[:ndim])
     if not all(math.isfinite(v) for v in (capture_time, x, y, yaw)):
         raise WireError("bad_field", "capture time and pose must be finite")
+    if limits is not None:  # from the header alone: the body is neither read nor inflated
+        limits.check(kind, shape, dtype)
     if math.prod(shape) > max_elements:
         raise WireError("too_large", f"shape {shape} has {math.prod(shape)} elements, cap {max_elements}")
     if body_len > max_body_bytes:

@@ -20,6 +20,7 @@ reference line.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import math
 import os
@@ -28,6 +29,8 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from coperc.files import write_text_atomic
 
 DEFAULT_CLASSES = ("vehicle", "drivable", "lane")
 CLASS_ABBREV = {"vehicle": "veh", "drivable": "drv", "lane": "lane"}
@@ -99,8 +102,7 @@ def write_json(results: Mapping[str, Any], path: Path | str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     text = json.dumps(_clean(results), sort_keys=True, indent=2, allow_nan=False,
                       ensure_ascii=False)
-    path.write_text(text + "\n", encoding="utf-8")
-    return path
+    return write_text_atomic(path, text + "\n")
 
 
 def _unique(items) -> list:
@@ -277,11 +279,11 @@ def _csv_rows(results) -> tuple[list[str], list[dict[str, str]]]:
 
 def _write_csv(results, path: Path) -> Path:
     columns, rows = _csv_rows(results)
-    with path.open("w", newline="", encoding="utf-8") as fh:
-        w = csv.DictWriter(fh, fieldnames=columns, lineterminator="\n")
-        w.writeheader()
-        w.writerows(rows)
-    return path
+    text = io.StringIO(newline="")
+    w = csv.DictWriter(text, fieldnames=columns, lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    return write_text_atomic(path, text.getvalue())
 
 
 # ---------------------------------------------------------------- plots
@@ -422,6 +424,11 @@ def _header_lines(results) -> list[str]:
     cav_s = ", ".join(str(c) for c in cavs) if isinstance(cavs, (list, tuple)) and cavs else MISSING
     show = lambda k: MISSING if results.get(k) in (None, "") else str(results.get(k))
     lines = [f"# Collaborative perception run: {results.get('scenario', 'unnamed')}", ""]
+    if results.get("complete") is False:
+        done = results.get("frames_done")
+        lines += [f"**Incomplete run:** it stopped after {MISSING if done is None else done} of "
+                  f"{show('frames')} frames ({results.get('stopped') or 'interrupted'}); every figure "
+                  f"below covers those frames only.", ""]
     items = [("Scenario", show("scenario") + (f" (`{results['scenario_file']}`)"
                                              if results.get("scenario_file") else "")),
              ("Run id", show("run_id")), ("Frames", show("frames")), ("Ego vehicle", show("ego")),
@@ -487,11 +494,23 @@ def _bus_section(results) -> list[str]:
               f"- **Messages:** {_int_or_missing(bus.get('messages'))}",
               f"- **Bytes:** {_bytes_str(bus.get('bytes'))}",
               f"- **Malformed messages dropped:** {_int_or_missing(bus.get('malformed'))}"]
+    reasons = _drop_reasons(bus.get("malformed_by_reason"))
+    if reasons:
+        lines.append(f"- **Dropped, by reason:** {reasons}")
     known = {"latency_ms", "messages", "bytes", "malformed"}
     for k, v in bus.items():
         if k not in known and not isinstance(v, (Mapping, list)):
             lines.append(f"- **{k}:** {v}")
     return lines + [""]
+
+
+def _drop_reasons(by_reason: Any) -> str:
+    """"reason n, ..." of the non-zero counts of a {reason: count} map, most first; "" if none."""
+    if not isinstance(by_reason, Mapping):
+        return ""
+    counts = [(str(k), _num(v)) for k, v in by_reason.items()]
+    counts = sorted(((k, v) for k, v in counts if v is not None and v > 0), key=lambda kv: (-kv[1], kv[0]))
+    return ", ".join(f"{k} {_int_or_missing(v)}" for k, v in counts)
 
 
 def _faults_section(results) -> list[str]:
@@ -598,8 +617,7 @@ def write_report(results: Mapping[str, Any], out_dir: Path | str) -> dict[str, P
         if name not in plots and stale.is_file():
             stale.unlink()
 
-    md = out_dir / "report.md"
-    md.write_text(_markdown(results, out_dir, plots), encoding="utf-8")
+    md = write_text_atomic(out_dir / "report.md", _markdown(results, out_dir, plots))
     out["report.md"] = md
     out.update(plots)
     return out

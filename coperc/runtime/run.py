@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import secrets
+import shutil
 import socket
 import subprocess
 import sys
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
 
-from coperc.comm.bus import Bus, BusConfig, free_port
+from coperc.comm.bus import SECRET_ENV, Bus, BusConfig, free_port, new_secret
 from coperc.config import Scenario
 from coperc.fusion import FusionStrategy, build_strategies
 from coperc.fusion.feature_level import FeatureLevelFusion
@@ -29,6 +30,8 @@ from coperc.models.tvb import TVB
 from coperc.runtime import protocol
 
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
+# what a run writes into its folder: `--force` removes these and nothing else
+RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs")
 
 
 class RunError(RuntimeError):
@@ -104,9 +107,12 @@ def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None
             raise RunError(f"--connect {connect}: nothing answers there ({err})") from None
 
 
-def _spawn(name: str, module: str, argv: list[str], logs: Path) -> Agent:
+def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | None) -> Agent:
     log = logs / f"{name}.log"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env.pop(SECRET_ENV, None)
+    if secret is not None:   # in the environment, not the command line: `ps` shows arguments to everyone
+        env[SECRET_ENV] = secret.hex()
     with log.open("w") as handle:
         process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=handle, stderr=subprocess.STDOUT,
                                    env=env, start_new_session=True)
@@ -132,18 +138,44 @@ def _tail(path: Path, lines: int = 15) -> str:
     return "\n".join("    " + line for line in text[-lines:])
 
 
+def prepare_out(out: Path, force: bool) -> None:
+    """Refuse a run folder that holds anything unless `force`; with it, remove what an earlier run
+    wrote there (and nothing else), so a report never sits beside another run's logs."""
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise RunError(f"--out {out}: exists and is not a folder")
+    if not any(out.iterdir()):
+        return
+    if not force:
+        raise RunError(f"--out {out}: the folder is not empty (an earlier run?); give another --out, "
+                       f"or --force to replace that run's files")
+    for name in RUN_FILES:
+        path = out / name
+        if path.is_dir():
+            shutil.rmtree(path)
+        elif path.exists():
+            path.unlink()
+
+
 def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect: str | None = None,
         on_progress: Callable[[int, int], None] | None = None, run_id: str | None = None,
-        port: int | None = None, threads: int = 1, every_ego: bool = False) -> Path:
+        port: int | None = None, threads: int = 1, every_ego: bool = False, force: bool = False,
+        authenticate: bool = True) -> Path:
     """Run the scenario for `frames` frames; returns the report's path (RunError if it failed).
 
     `on_progress(frame, frames)` is called as the ego finishes frames. `run_id` and `port` (of
     the embedded hub on loopback) are chosen freshly unless given. `threads`: torch CPU threads
     of each agent; one each is best when the agents outnumber the cores
     (benchmarks/bench_run.py measures it). `every_ego`: score every CAV as ego in turn.
+    `force`: replace an earlier run's files in `out` (else a non-empty `out` is refused).
+    `authenticate`: a fresh run secret in every agent's environment; each drops (and the ego
+    counts) every message not signed with it (docs/security.md).
     """
     checkpoint = checkpoint_of(scenario)
     preflight(scenario, checkpoint, connect)
+    prepare_out(out, force)
+    secret = new_secret() if authenticate else None
     run_id = run_id or secrets.token_hex(4)
     if connect:
         world_where, member_where = ["--connect", connect, "--client"], ["--connect", connect, "--client"]
@@ -166,15 +198,16 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     agents: list[Agent] = []
     interrupted = False
     try:
-        agents.append(_spawn("world", "agents.world", common + world_where, logs))
+        agents.append(_spawn("world", "agents.world", common + world_where, logs, secret))
         time.sleep(0.2)  # let the hub bind before the others dial it (they retry anyway)
         for slot in range(scenario.cavs.count):
             agents.append(_spawn(f"vehicle{slot}", "agents.vehicle",
-                                 common + member_where + ["--slot", str(slot), "--checkpoint", str(checkpoint)], logs))
+                                 common + member_where + ["--slot", str(slot), "--checkpoint", str(checkpoint)], logs,
+                                 secret))
         ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out)],
-                     logs)
+                     logs, secret)
         agents.append(ego)
-        _watch(watcher, run_id, agents, ego, frames, on_progress)
+        _watch(watcher, run_id, agents, ego, frames, on_progress, secret)
     except KeyboardInterrupt:
         interrupted = True
         raise
@@ -188,16 +221,20 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     return report
 
 
-def _watch(config: BusConfig, run_id: str, agents: list[Agent], ego: Agent, frames: int, on_progress) -> None:
-    """Follow the ego's progress until it exits; fail fast if the world or the ego dies."""
-    with Bus(config) as bus:
+def _watch(config: BusConfig, run_id: str, agents: list[Agent], ego: Agent, frames: int, on_progress,
+           secret: bytes | None) -> None:
+    """Follow the ego's progress until it exits; fail fast if the world or the ego dies. A progress
+    message that is not one (a frame that is not an integer in 0..frames) is dropped and counted."""
+    dropped = 0
+    with Bus(config, secret=secret) as bus:
         progress = bus.subscribe(protocol.progress_key(run_id), maxsize=1024, on_full="drop_oldest")
         done = -1
         while ego.process.poll() is None:
             for item in progress.drain():
                 try:
-                    done = max(done, int(protocol.load(item.payload, ("frame",))["frame"]))
+                    done = max(done, protocol.parse_progress(item.payload, frames))
                 except protocol.ProtocolError:
+                    dropped += 1
                     continue
                 if on_progress:
                     on_progress(min(done + 1, frames), frames)
@@ -205,6 +242,8 @@ def _watch(config: BusConfig, run_id: str, agents: list[Agent], ego: Agent, fram
             if world.process.poll() not in (None, 0):
                 raise RunError(f"the world agent failed (exit {world.process.returncode}):\n{_tail(world.log)}")
             time.sleep(0.05)
+    if dropped:
+        print(f"coperc: dropped {dropped} malformed progress messages", file=sys.stderr)
     if ego.process.returncode != 0:
         others = "".join(f"\n  {a.name}: exit {a.process.poll()}, log {a.log}" for a in agents if a is not ego)
         raise RunError(f"the ego agent failed (exit {ego.process.returncode}):\n{_tail(ego.log)}{others}")

@@ -20,6 +20,7 @@ from coperc.sim.world import Appearance, Box, VehicleState, WorldFrame
 
 FORMAT = "coperc.world/1"
 MAX_STATE_BYTES = 16 * 1024 * 1024
+MAX_INDEX = 0xFFFFFFFF  # frame and episode indices fit the wire header's u32 frame field
 
 
 class StateError(ValueError):
@@ -64,13 +65,24 @@ def _require(doc: dict, key: str, kind: type | tuple[type, ...]) -> Any:
     return doc[key]
 
 
+def _count(doc: dict, key: str) -> int:
+    value = _require(doc, key, int)
+    if not 0 <= value <= MAX_INDEX:
+        raise StateError(f"world state: '{key}' is {value}, expected 0 to {MAX_INDEX}")
+    return value
+
+
 def decode_frame(data: bytes | bytearray | memoryview) -> WorldFrame:
-    """Parse and validate a world-state message (StateError names what is wrong)."""
+    """Parse and validate a world-state message; anything wrong with it, however it is built
+    (deep nesting, huge integers, NaN, wrong types), raises StateError naming it, nothing else."""
     if len(data) > MAX_STATE_BYTES:
         raise StateError(f"world state: {len(data)} bytes, cap {MAX_STATE_BYTES}")
     try:
         doc = json.loads(bytes(data))
-    except (UnicodeDecodeError, json.JSONDecodeError) as err:
+    except RecursionError:
+        # A few kB of "[" nest deeper than the parser's stack; a world state nests 5 deep.
+        raise StateError("world state: JSON nested too deeply") from None
+    except ValueError as err:  # JSONDecodeError, UnicodeDecodeError, an integer of > 4300 digits
         raise StateError(f"world state: not JSON ({err})") from None
     if not isinstance(doc, dict) or doc.get("format") != FORMAT:
         raise StateError(f"world state: expected format {FORMAT!r}")
@@ -86,7 +98,8 @@ def decode_frame(data: bytes | bytearray | memoryview) -> WorldFrame:
     road = _require(doc, "road", dict)
     lines = []
     for k, line in enumerate(_require(road, "lane_lines", list)):
-        if not isinstance(line, dict) or line.get("kind") not in {int(v) for v in LineKind}:
+        kind = line.get("kind") if isinstance(line, dict) else None
+        if not isinstance(kind, int) or isinstance(kind, bool) or kind not in {int(v) for v in LineKind}:
             raise StateError(f"world state: road.lane_lines[{k}]: bad kind")
         lines.append(LaneLine(_points(line.get("points"), f"road.lane_lines[{k}]"), LineKind(line["kind"])))
     drivable = tuple(_points(p, f"road.drivable[{k}]") for k, p in enumerate(_require(road, "drivable", list)))
@@ -94,9 +107,10 @@ def decode_frame(data: bytes | bytearray | memoryview) -> WorldFrame:
     lighting = appearance.get("lighting")
     if lighting not in ("day", "dusk", "night"):
         raise StateError(f"world state: appearance.lighting {lighting!r}")
+    index, episode = _count(doc, "index"), _count(doc, "episode")
+    when = _numbers([_require(doc, "time", (int, float))], 1, "time")[0]
     return WorldFrame(
-        index=int(_require(doc, "index", int)), time=float(_require(doc, "time", (int, float))),
-        episode=int(_require(doc, "episode", int)), vehicles=tuple(vehicles), cav_ids=cav_ids,
+        index=index, time=when, episode=episode, vehicles=tuple(vehicles), cav_ids=cav_ids,
         road=RoadGeometry(drivable, tuple(lines)),
         occluders=tuple(Box(*_numbers(b, 6, f"occluders[{k}]"))
                         for k, b in enumerate(_require(doc, "occluders", list))),
