@@ -59,7 +59,7 @@ class SplitInMemory:
         return len(self.names)
 
     def batch(self, index: torch.Tensor, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-        """The model's batch dict (DESIGN.md tensors, float) for sample indices `index`."""
+        """The model's batch dict (the tensors of docs/conventions.md, float) for sample indices `index`."""
         return {
             "images": self.images[index].to(device).float().div_(255.0),
             "intrinsics": self.intrinsics[index].to(device),

@@ -18,7 +18,7 @@ starts a new folder (`scenario_part_name`) when the set changes or the traffic r
 are the ids zero-padded to 6 digits (`cav_folder_name`), so they sort the same as strings and as
 numbers; the loader reads them and real OPV2V's unpadded ones alike.
 
-The loader returns torch tensors in coperc's conventions (DESIGN.md): single-CAV samples from
+The loader returns torch tensors in coperc's conventions (docs/conventions.md): single-CAV samples from
 `Opv2vDataset`, ego-first groups of CAVs from `Opv2vGroupDataset`. A missing or corrupt file
 raises `DatasetError` naming it; with `on_error="skip"` the sample is skipped, counted in
 `skipped` and reported by a `DatasetWarning`.
@@ -59,7 +59,7 @@ if TYPE_CHECKING:  # the loader must not pull in the simulator and its renderer
     from coperc.sim.world import WorldFrame
 
 OPV2V_GRID = BevGrid(256, 256, 0.390625)
-BEV_FILES = ("bev_dynamic", "bev_static", "bev_lane")  # DESIGN.md class order
+BEV_FILES = ("bev_dynamic", "bev_static", "bev_lane")  # the class order of docs/conventions.md
 VISIBILITY_FILES = ("bev_visibility", "bev_visibility_corp")
 LIDAR_HEIGHT_M = 1.9  # the virtual LiDAR coperc writes: vehicle centre, OPV2V's usual height
 PROTOCOL_FILE = "data_protocol.yaml"
@@ -451,7 +451,7 @@ def _scan(split_dir: Path) -> list[SampleKey]:
 class Opv2vDataset(Dataset):
     """Single-CAV samples of an OPV2V-layout split (coperc-written or real OPV2V).
 
-    Each item is a dict of tensors in DESIGN.md conventions:
+    Each item is a dict of tensors in the conventions of docs/conventions.md:
       images (Ncam, 3, H, W) float32 in [0, 1], RGB;  intrinsics (Ncam, 3, 3) float32 (rescaled
       with image_size);  cam_to_ego (Ncam, 4, 4) float32, OpenCV camera axes -> this CAV's
       vehicle frame;  bev (3, Hb, Wb) float32 (vehicle, drivable, lane);  visibility,

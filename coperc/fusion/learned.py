@@ -6,7 +6,7 @@ One interface for every strategy:
 
 Agent 0 is the ego; `present` masks padded or absent agents; each agent's features are on its
 own copy of `grid` (typically `ModelConfig.query_grid`, where TVB's BEV feature x lives) and
-`agent_to_ego` is DESIGN.md's per-agent transform. `FeatureFusion.forward` warps every agent
+`agent_to_ego` is the per-agent transform of docs/conventions.md. `FeatureFusion.forward` warps every agent
 into the ego frame with `coperc.fusion.warp.warp` (the code used at run time) and hands the
 strategy's `combine` the warped features and mask = present & valid-after-warp.
 
@@ -141,7 +141,7 @@ class V2VNet(FeatureFusion):
     """V2VNet (Wang et al. 2020): `rounds` of neighbour message passing with a ConvGRU update; the ego's final state.
 
     Every agent's state starts as its warped features. Each round, the message from neighbour
-    j to agent i is relu(3x3 conv on [h_j, h_i]) (REFERENCES.md's V2VNet: the sender's state
+    j to agent i is relu(3x3 conv on [h_j, h_i]) (V2VNet as OpenCOOD implements it: the sender's state
     with the receiver's); agent i takes the per-cell mean over the neighbours j != i valid at
     the cell (0 where none is) and updates its state with a shared ConvGRU cell. States stay
     zero where their agent is masked, so a blind area never becomes a message. Everything is

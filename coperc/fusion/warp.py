@@ -1,7 +1,7 @@
 """Warping BEV maps from a sender's grid into the ego's grid (same `BevGrid`, different vehicle).
 
 The sampling grid is one affine map per agent, derived from the grid convention of
-DESIGN.md (cell (i, j) centre x = (H/2 - i - 0.5) r, y = (W/2 - j - 0.5) r) and the
+docs/conventions.md (cell (i, j) centre x = (H/2 - i - 0.5) r, y = (W/2 - j - 0.5) r) and the
 normalised coordinates of `grid_sample` with align_corners=False (u = (2 j + 1) / W - 1 for the
 column, v = (2 i + 1) / H - 1 for the row, so u = v = +-1 are the outer cell edges):
 
@@ -64,7 +64,7 @@ def warp(
     """Resample maps (*batch, C, H, W), each on its agent's grid, onto the ego's grid.
 
     agent_to_ego: (*batch, 4, 4) transforms from each agent's vehicle frame to the ego's
-    (DESIGN.md's per-agent transform), e.g. (A, 4, 4) for maps (A, C, H, W).
+    (docs/conventions.md: the per-agent transform), e.g. (A, 4, 4) for maps (A, C, H, W).
     Returns (warped (*batch, C, H, W) in maps' dtype, valid (*batch, H, W) bool).
     """
     if mode not in _MODES:

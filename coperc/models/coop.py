@@ -127,7 +127,7 @@ def shares_encoder(model: CooperativeTVB, tvb: TVB) -> bool:
 
 
 def as_ego_alone(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-    """A single-agent batch (DESIGN.md tensors) as a group of one: an A = 1 axis, present, identity transform."""
+    """A single-agent batch (the tensors of docs/conventions.md) as a group of one: an A = 1 axis, present, identity transform."""
     images = batch["images"]
     b = images.shape[0]
     out = dict(batch)

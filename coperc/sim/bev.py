@@ -1,4 +1,4 @@
-"""BEV ground truth on a vehicle-centred grid (DESIGN.md): vehicles, drivable area, lanes.
+"""BEV ground truth on a vehicle-centred grid (docs/conventions.md): vehicles, drivable area, lanes.
 
 Vehicles are rasterised exactly: a cell is set when its centre lies inside the footprint, so
 a rasterised vehicle matches a brute-force point-in-polygon test of highway-env's own

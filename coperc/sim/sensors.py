@@ -21,7 +21,7 @@ class CavObservation:
     images: (Ncam, H, W, 3) uint8 RGB.
     intrinsics: (Ncam, 3, 3) pixels.  cam_to_vehicle: (Ncam, 4, 4), OpenCV camera axes.
     pose: (4, 4) vehicle-to-world at capture.
-    bev: (3, Hb, Wb) bool in DESIGN.md class order (vehicle, drivable area, lane).
+    bev: (3, Hb, Wb) bool in the class order of docs/conventions.md (vehicle, drivable area, lane).
     visibility: (Hb, Wb) bool, footprints of the vehicles this CAV's cameras see.
     visibility_corp: (Hb, Wb) bool, footprints of the vehicles any CAV sees.
     """
