@@ -75,7 +75,8 @@ def cmd_dataset(args: argparse.Namespace) -> int:
                 short = True
                 print(f"coperc: warning: frame {frame.index} has {len(frame.cav_ids)} CAVs, fewer than "
                       f"cavs.count {scn.cavs.count}: the road has no more vehicles", file=sys.stderr)
-            write_frame(args.out, args.split, folders[-1], frame, sensors.observe(frame), scn.comm.range_m)
+            write_frame(args.out, args.split, folders[-1], frame, sensors.observe(frame), scn.comm.range_m,
+                        aux_labels=args.aux_labels)
     finally:
         world.close()
     print(f"wrote {args.frames} frames to {len(folders)} scenario folder(s) of one fixed set of CAVs "
@@ -403,6 +404,10 @@ def build_parser() -> argparse.ArgumentParser:
                         "each other or with `coperc run`, which simulates the scenario's own seed)")
     p.add_argument("--stride", type=_positive, default=1,
                    help="keep every STRIDE-th simulated frame (default 1)")
+    p.add_argument("--aux-labels", action="store_true",
+                   help="also write each camera's per-pixel depth (<ts>_depth<i>.png, uint16 mm) and class "
+                        "(<ts>_labels<i>.png: 0 other, 1 road, 2 lane, 3 vehicle, 4 building), for image-space "
+                        "supervision; OPV2V loaders ignore them")
     p.set_defaults(run=cmd_dataset)
 
     p = sub.add_parser("show", help="draw one frame: all cameras, BEV ground truth, world from above",

@@ -78,7 +78,9 @@ def make_observation(frame: WorldFrame, vid: int, rng: np.random.Generator) -> C
         bev=rng.random((3, GRID.height, GRID.width)) < 0.3,
         visibility=rng.random((GRID.height, GRID.width)) < 0.2,
         visibility_corp=rng.random((GRID.height, GRID.width)) < 0.4,
-        seen_ids=frozenset())
+        seen_ids=frozenset(),
+        depth=rng.random((cams, IMAGE_H, IMAGE_W)).astype(np.float32) * 80.0,
+        pixel_labels=rng.integers(0, 5, (cams, IMAGE_H, IMAGE_W), dtype=np.uint8))
 
 
 @pytest.fixture

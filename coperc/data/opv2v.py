@@ -158,6 +158,11 @@ def opv2v_annotation(obs: CavObservation, frame: WorldFrame, comm_range_m: float
     return doc
 
 
+def depth_png(depth: np.ndarray) -> np.ndarray:
+    """Metres (float) -> uint16 millimetres, rounded and clipped to 65535 (0 stays "nothing in range")."""
+    return np.clip(np.round(np.asarray(depth, dtype=np.float64) * 1000.0), 0, 65535).astype(np.uint16)
+
+
 def _write_png(path: Path, image: np.ndarray) -> None:
     ok, data = cv2.imencode(".png", np.ascontiguousarray(image))
     if not ok:
@@ -170,8 +175,14 @@ def _mask_png(mask: np.ndarray) -> np.ndarray:
 
 
 def write_frame(root: str | Path, split: str, scenario_name: str, frame: WorldFrame,
-                observations: dict[int, CavObservation], comm_range_m: float) -> None:
-    """Write every CAV's images, BEV targets and yaml for one frame (timestamp = frame index)."""
+                observations: dict[int, CavObservation], comm_range_m: float, aux_labels: bool = False) -> None:
+    """Write every CAV's images, BEV targets and yaml for one frame (timestamp = frame index).
+
+    aux_labels: also each camera's per-pixel depth (`<ts>_depth<i>.png`, uint16 millimetres, 0 where
+    nothing is in range, 65535 at or beyond 65.5 m) and class (`<ts>_labels<i>.png`, uint8 index into
+    coperc.sim.render.PIXEL_CLASSES: 0 other, 1 road, 2 lane, 3 vehicle, 4 building), files OPV2V's
+    loaders ignore.
+    """
     stem = timestamp_name(frame.index)
     for cav_id, obs in observations.items():
         if obs.frame != frame.index:
@@ -188,6 +199,10 @@ def write_frame(root: str | Path, split: str, scenario_name: str, frame: WorldFr
             _write_png(folder / f"{stem}_{name}.png", _mask_png(mask))
         for name, mask in zip(VISIBILITY_FILES, (obs.visibility, obs.visibility_corp)):
             _write_png(folder / f"{stem}_{name}.png", _mask_png(mask))
+        if aux_labels:
+            for i, (depth, labels) in enumerate(zip(obs.depth, obs.pixel_labels)):
+                _write_png(folder / f"{stem}_depth{i}.png", depth_png(depth))
+                _write_png(folder / f"{stem}_labels{i}.png", np.asarray(labels, dtype=np.uint8))
         # The yaml goes last: samples are indexed by their yaml, so an interrupted write leaves
         # no half-written sample behind.
         text = yaml.safe_dump(opv2v_annotation(obs, frame, comm_range_m), sort_keys=False)

@@ -55,16 +55,27 @@ BODY, CABIN, BUILDING = 0, 1, 2
 _SHIFT = 4             # OpenCV fixed-point bits for drawing the ground texture
 
 
+# What each pixel of a camera sees (RenderedViews.surface); "lane" is added from the BEV lane
+# raster by coperc.sim.sensors (pixel_labels), which knows the grid.
+PIXEL_CLASSES = ("other", "road", "lane", "vehicle", "building")  # other: sky, terrain, beyond range
+OTHER, ROAD, LANE, VEHICLE, BUILDING = range(len(PIXEL_CLASSES))
+
+
 @dataclass(frozen=True)
 class RenderedViews:
-    """One CAV's camera images at one frame.
+    """One CAV's camera images at one frame, and what each pixel shows.
 
     images: (Ncam, H, W, 3) uint8 RGB. vehicle_ids: (Ncam, H, W) int32, the coperc vehicle_id
-    visible at each pixel centre, -1 where ground, sky or a building is seen.
+    visible at each pixel centre, -1 where ground, sky or a building is seen. depth: (Ncam, H, W)
+    float32, camera-frame z of the surface seen (metres), 0 where nothing lies within the
+    renderer's max_distance (sky, far ground). surface: (Ncam, H, W) uint8 index into
+    PIXEL_CLASSES: OTHER, ROAD (drivable ground), VEHICLE or BUILDING.
     """
 
     images: np.ndarray
     vehicle_ids: np.ndarray
+    depth: np.ndarray
+    surface: np.ndarray
 
 
 # --- looks: lighting palettes ------------------------------------------------------------------
@@ -743,6 +754,10 @@ class Renderer:
         # Ground: texture at the fixed vehicle-frame ground points of the pixels, lit and hazed
         # with terms fixed per look and rain: lit = albedo (A - road D) + road C + B.
         ground = self._sample_ground(frame.road, pose)
+        depth = np.zeros(image.shape[0], dtype=np.float32)
+        surface = np.full(image.shape[0], OTHER, dtype=np.uint8)
+        depth[rays.index] = rays.distance / self._ray_length[rays.index]
+        surface[rays.index] = np.where(ground[:, 3] >= 0.5, ROAD, OTHER)
         a, b, c, d = self._ground_terms(look_name, rain)
         albedo, road = ground[:, :3], ground[:, 3:]
         if c is None:
@@ -766,11 +781,16 @@ class Renderer:
         image[hits.pixel] = colour
         ids = np.full(image.shape[0], -1, dtype=np.int32)
         # Beyond max_distance a box is pure haze: nothing is visible there.
-        ids[hits.pixel] = np.where(distance < self.max_distance, prims.vehicle_id[hits.prim], -1)
+        near = distance < self.max_distance
+        ids[hits.pixel] = np.where(near, prims.vehicle_id[hits.prim], -1)
+        depth[hits.pixel] = np.where(near, hits.depth, 0.0)
+        is_vehicle = prims.vehicle_id[hits.prim] >= 0
+        surface[hits.pixel] = np.where(near, np.where(is_vehicle, VEHICLE, BUILDING), OTHER)
 
         images = self._camera_effects(image, look, rain, rng)
-        return RenderedViews(images=images,
-                             vehicle_ids=ids.reshape(rig.count, rig.height, rig.width))
+        shape = (rig.count, rig.height, rig.width)
+        return RenderedViews(images=images, vehicle_ids=ids.reshape(shape), depth=depth.reshape(shape),
+                             surface=surface.reshape(shape))
 
     # --- ground ----------------------------------------------------------------------------
 
