@@ -96,3 +96,41 @@ def test_dataset_writes_the_aux_labels_on_request(tmp_path, scene):
     assert main(["dataset", str(ROOT / "scenarios" / "highway.yaml"), "--frames", "1", "--out", str(tmp_path / "plain"),
                  "--split", "train"]) == 0
     assert not list((tmp_path / "plain").rglob("*_depth*.png"))
+
+
+def test_image_losses_train_on_aux_labelled_data(tmp_path):
+    """A dataset written with --aux-labels loads with depth and classes, and a TVB with image-space
+    supervision fits them (both image terms fall) while the plain recipe ignores them."""
+    import dataclasses
+
+    import torch
+
+    from coperc.data.memory import SplitInMemory
+    from coperc.models.checkpoint import build_model
+    from coperc.models.config import PRESETS
+
+    out = tmp_path / "data"
+    assert main(["dataset", str(ROOT / "scenarios" / "highway.yaml"), "--frames", "1", "--out", str(out),
+                 "--split", "train", "--aux-labels"]) == 0
+    split = SplitInMemory.load(out, "train")
+    batch = split.batch(torch.arange(2))
+    assert batch["depth"].shape == batch["images"].shape[:2] + batch["images"].shape[-2:]
+    assert batch["pixel_labels"].dtype == torch.long and int(batch["pixel_labels"].max()) < len(PIXEL_CLASSES)
+    assert float(batch["depth"].max()) > 5.0
+    torch.manual_seed(0)
+    small = dict(backbone_widths=(8, 8, 16, 16), embed_dim=16, heads=2, latent_channels=(8, 8, 8),
+                 decoder_channels=(8, 8), head_channels=8, baf_hidden=8, samples=2, train_samples=2)
+    plain = build_model("tvb", dataclasses.replace(PRESETS["tvb"], **small)).train()
+    assert "image_depth" not in plain(batch)["losses"]
+    model = build_model("tvb", dataclasses.replace(PRESETS["tvb"], image_depth_weight=1.0, image_class_weight=1.0,
+                                                   **small)).train()
+    optimiser = torch.optim.Adam(model.parameters(), lr=5e-3)
+    history = []
+    for step in range(30):
+        losses = model(batch, step=step)["losses"]
+        optimiser.zero_grad()
+        losses["total"].backward()
+        optimiser.step()
+        history.append((losses["image_depth"].item(), losses["image_class"].item()))
+    first, last = np.array(history[:3]).mean(0), np.array(history[-3:]).mean(0)
+    assert np.all(last < 0.8 * first), history

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import torch
 
-from coperc.data.opv2v import Opv2vDataset
+from coperc.data.opv2v import DatasetError, Opv2vDataset
 from coperc.progress import progress
 
 
@@ -30,6 +30,8 @@ class SplitInMemory:
     visibility: torch.Tensor
     names: list[str]
     skipped: dict[str, str]
+    depth: torch.Tensor | None = None          # (S, Ncam, H, W) uint16 millimetres (--aux-labels data)
+    pixel_labels: torch.Tensor | None = None   # (S, Ncam, H, W) uint8
 
     @classmethod
     def load(cls, root: str | Path, split: str, limit: int | None = None) -> SplitInMemory:
@@ -46,6 +48,13 @@ class SplitInMemory:
             row = {"images": (sample["images"] * 255.0).round_().to(torch.uint8),
                    "intrinsics": sample["intrinsics"], "cam_to_ego": sample["cam_to_ego"],
                    "bev": sample["bev"] > 0.5, "visibility": sample["visibility"] > 0.5}
+            if "depth" in sample:
+                row["depth"] = (sample["depth"] * 1000.0).round_().clamp_(0, 65535).to(torch.int32).to(torch.uint16)
+                row["pixel_labels"] = sample["pixel_labels"].to(torch.uint8)
+            if columns and set(row) != set(columns):
+                raise DatasetError(f"{root}/{split}: sample {sample['scenario']}/{sample['cav_id']}/"
+                                   f"{sample['timestamp']} {'lacks' if len(row) < len(columns) else 'has'} the "
+                                   f"--aux-labels files that the first sample {'has' if len(row) < len(columns) else 'lacks'}")
             if not columns:
                 columns = {k: torch.empty((len(keys), *v.shape), dtype=v.dtype) for k, v in row.items()}
             slot = len(names)   # skipped samples leave no gap
@@ -59,11 +68,16 @@ class SplitInMemory:
         return len(self.names)
 
     def batch(self, index: torch.Tensor, device: torch.device | str = "cpu") -> dict[str, torch.Tensor]:
-        """The model's batch dict (the tensors of docs/conventions.md, float) for sample indices `index`."""
-        return {
+        """The model's batch dict (the tensors of docs/conventions.md, float) for sample indices `index`;
+        with aux labels also "depth" (metres) and "pixel_labels" (long)."""
+        out = {
             "images": self.images[index].to(device).float().div_(255.0),
             "intrinsics": self.intrinsics[index].to(device),
             "cam_to_ego": self.cam_to_ego[index].to(device),
             "bev": self.bev[index].to(device).float(),
             "visibility": self.visibility[index].to(device).float(),
         }
+        if self.depth is not None:
+            out["depth"] = self.depth[index].to(torch.int32).to(device).float().mul_(1e-3)
+            out["pixel_labels"] = self.pixel_labels[index].to(device).long()
+        return out

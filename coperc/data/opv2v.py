@@ -554,7 +554,8 @@ class Opv2vDataset(Dataset):
         cam_to_ego = invert(ann.bev_to_vehicle) @ ann.cam_to_vehicle
         bev = np.stack([_read_mask(key.png(name), ann.grid) for name in BEV_FILES])
         vis, corp = (_read_mask(key.png(name), ann.grid) for name in VISIBILITY_FILES)
-        return {
+        aux = self._aux_labels(key, len(images), size)
+        return {**aux,
             "images": torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float().div_(255.0),
             "intrinsics": torch.from_numpy(np.stack(intrinsics)).float(),
             "cam_to_ego": torch.from_numpy(cam_to_ego).float(),
@@ -566,6 +567,23 @@ class Opv2vDataset(Dataset):
             "cav_id": key.cav_id,
             "timestamp": int(key.timestamp),
         }
+
+    def _aux_labels(self, key: SampleKey, cameras: int, size: tuple[int, int] | None) -> dict[str, torch.Tensor]:
+        """"depth" (Ncam, H, W) metres and "pixel_labels" (Ncam, H, W) long from `coperc dataset
+        --aux-labels` files, resized (nearest) like the images; {} for a sample without them."""
+        if not key.png("depth0").is_file():
+            return {}
+        depths, labels = [], []
+        for i in range(cameras):
+            for name, out, scale in ((f"depth{i}", depths, 1e-3), (f"labels{i}", labels, 1)):
+                path = key.png(name)
+                plane = _read_png(path, cv2.IMREAD_UNCHANGED)
+                if plane.ndim != 2 or plane.shape != size:
+                    raise _error(path, f"is {plane.shape[::-1]} pixels, expected one {size[1]}x{size[0]} plane")
+                if self.image_size is not None and plane.shape != self.image_size:
+                    plane = cv2.resize(plane, self.image_size[::-1], interpolation=cv2.INTER_NEAREST)
+                out.append(plane.astype(np.float32) * scale if scale != 1 else plane.astype(np.int64))
+        return {"depth": torch.from_numpy(np.stack(depths)), "pixel_labels": torch.from_numpy(np.stack(labels))}
 
     def peer_sample(self, peer: SampleKey, delay: int) -> SampleKey | None:
         """`peer`'s newest sample at least `delay` timestamps (simulated frames) older than `peer`

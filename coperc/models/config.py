@@ -86,6 +86,9 @@ class ModelConfig:
     focal_gamma: float = 2.0       # focal exponent; 0 gives plain per-class weighted BCE
     use_visibility: bool = False   # True: cells with visibility 0 do not count in the segmentation losses
     kl_warmup_steps: int = 0       # linear ramp of the KL and L_J weights from 0 over this many steps
+    image_depth_weight: float = 0.0  # L1 on per-pixel log-depth of the camera features (image_head.py);
+                                   # needs `coperc dataset --aux-labels` data; 0 = not built
+    image_class_weight: float = 0.0  # cross-entropy on per-pixel class (other, road, lane, vehicle, building)
     free_nats: float = 0.0         # the KL part of the loss has no gradient while the batch's KL
                                    # estimate is below this many nats (free bits on the whole latent)
 
@@ -132,7 +135,7 @@ class ModelConfig:
         if len(self.pos_weight) != NUM_CLASSES:
             raise bad("pos_weight", f"needs {NUM_CLASSES} entries")
         for name in ("l1", "l2", "l3", "iou_weight", "fused_weight", "focal_gamma", "free_nats",
-                     "kl_warmup_steps"):
+                     "kl_warmup_steps", "image_depth_weight", "image_class_weight"):
             if getattr(self, name) < 0:
                 raise bad(name, "must be >= 0")
 

@@ -9,7 +9,7 @@ from coperc.models.config import ModelConfig
 from coperc.models.decoder import BevDecoder
 from coperc.models.encoder import CrossViewEncoder
 from coperc.models.head import PlainHead
-from coperc.models.losses import cvt_losses
+from coperc.models.losses import add_image_losses, cvt_losses
 
 
 class CVT(nn.Module):
@@ -32,11 +32,13 @@ class CVT(nn.Module):
         """Same batch and outputs as TVB with one candidate: "candidates" (B, 1, 3, Hb, Wb) logits,
         "fused" (B, 3, Hb, Wb) logits, "uncertainty" (zeros: one candidate has no spread), and
         "losses" when the batch holds "bev" targets."""
-        x = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
+        x, image_features = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"],
+                                         return_image_features=True)
         logits = self.head(self.decoder(x))
         out: dict[str, torch.Tensor | dict[str, torch.Tensor]] = {
             "candidates": logits[:, None], "fused": logits, "uncertainty": torch.zeros_like(logits)}
         if "bev" in batch:
             mask = batch["visibility"] if self.config.use_visibility else None
             out["losses"] = cvt_losses(self.config, logits, batch["bev"], mask)
+            add_image_losses(self.config, out["losses"], self.encoder.image_losses(image_features, batch))
         return out

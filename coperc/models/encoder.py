@@ -17,6 +17,7 @@ from coperc.geometry import BevGrid
 from coperc.models.attention import CrossViewAttention, ProjectedCrossViewAttention
 from coperc.models.backbone import BasicBlock, FeatureMerge, ResNetBackbone
 from coperc.models.config import ModelConfig
+from coperc.models.image_head import ImageHead
 from coperc.models.views import Views
 
 
@@ -29,13 +30,15 @@ class CrossViewEncoder(nn.Module):
     """Backbone + a learned BEV query refined by cross-view attention at each backbone scale."""
 
     def __init__(self, backbone: ResNetBackbone, query_grid: BevGrid, dim: int, strides: Sequence[int],
-                 layers: Sequence[nn.Module], metres: float, neck: FeatureMerge | None = None) -> None:
+                 layers: Sequence[nn.Module], metres: float, neck: FeatureMerge | None = None,
+                 image_head: ImageHead | None = None) -> None:
         """layers[k] attends to the features at strides[k] (the backbone's, or the neck's merged map);
-        coordinates are divided by `metres`."""
+        coordinates are divided by `metres`. `image_head` (training only) supervises the features
+        of the first of them in image space."""
         super().__init__()
         if len(layers) != len(strides):
             raise ValueError(f"CrossViewEncoder: {len(layers)} attention layers for {len(strides)} strides")
-        self.backbone, self.neck = backbone, neck
+        self.backbone, self.neck, self.image_head = backbone, neck, image_head
         self.strides = tuple(strides)
         self.query_hw = (query_grid.height, query_grid.width)
         self.metres = metres
@@ -56,10 +59,17 @@ class CrossViewEncoder(nn.Module):
                   if cfg.geometric_prior else
                   CrossViewAttention(*args, channels[s], cfg.mlp_ratio, cfg.attention_chunk)
                   for s in cfg.attend_strides]
-        return cls(backbone, cfg.query_grid, cfg.embed_dim, cfg.attend_strides, layers, max(cfg.grid.extent), neck)
+        first = cfg.attend_strides[0]
+        image_head = (ImageHead(channels[first], first) if cfg.image_depth_weight or cfg.image_class_weight
+                      else None)
+        return cls(backbone, cfg.query_grid, cfg.embed_dim, cfg.attend_strides, layers, max(cfg.grid.extent), neck,
+                   image_head)
 
-    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor) -> torch.Tensor:
-        """images (B, N, 3, H, W) in [0, 1], intrinsics (B, N, 3, 3), cam_to_ego (B, N, 4, 4) -> x (B, D, h, w)."""
+    def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
+                return_image_features: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
+        """images (B, N, 3, H, W) in [0, 1], intrinsics (B, N, 3, 3), cam_to_ego (B, N, 4, 4) -> x (B, D, h, w);
+        with `return_image_features` also the camera features the first layer attends to
+        (B * N, C, h', w'), for `image_losses`."""
         b, n = images.shape[:2]
         features = self.backbone(images.flatten(0, 1))
         if self.neck is not None:
@@ -71,4 +81,11 @@ class CrossViewEncoder(nn.Module):
             f = features[stride]
             x = layer(x, f.reshape(b, n, *f.shape[1:]), self.bev_xy, views)
             x = block(x.transpose(1, 2).reshape(b, -1, h, w)).flatten(2).transpose(1, 2)
-        return x.transpose(1, 2).reshape(b, -1, h, w)
+        x = x.transpose(1, 2).reshape(b, -1, h, w)
+        return (x, features[self.strides[0]]) if return_image_features else x
+
+    def image_losses(self, features: torch.Tensor, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        """The image head's terms when it exists and the batch holds "depth" and "pixel_labels", else {}."""
+        if self.image_head is None or "depth" not in batch or "pixel_labels" not in batch:
+            return {}
+        return self.image_head.losses(features, batch["depth"], batch["pixel_labels"])

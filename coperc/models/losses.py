@@ -119,3 +119,12 @@ def cvt_losses(cfg: ModelConfig, logits: torch.Tensor, target: torch.Tensor,
     terms = _fused_terms(cfg, logits, target, mask)
     terms["total"] = cfg.fused_weight * terms["fused_seg"] + cfg.iou_weight * terms["iou"]
     return terms
+
+
+def add_image_losses(cfg: ModelConfig, terms: dict[str, torch.Tensor], image: dict[str, torch.Tensor]) -> None:
+    """Add the image head's terms (`CrossViewEncoder.image_losses`) to `terms` and, weighted, to its total."""
+    if not image:
+        return
+    terms.update(image)
+    terms["total"] = terms["total"] + cfg.image_depth_weight * image["image_depth"] \
+        + cfg.image_class_weight * image["image_class"]

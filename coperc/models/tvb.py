@@ -17,7 +17,7 @@ from coperc.models.config import NUM_CLASSES, ModelConfig
 from coperc.models.decoder import BevDecoder
 from coperc.models.encoder import CrossViewEncoder
 from coperc.models.head import LatentHead
-from coperc.models.losses import tvb_losses
+from coperc.models.losses import add_image_losses, tvb_losses
 
 
 def spread(probs: torch.Tensor) -> torch.Tensor:
@@ -79,8 +79,12 @@ class TVB(nn.Module):
         (B, 3, Hb, Wb) the std of the candidates' probabilities; with "bev" also "posterior"
         (B, 1, 3, Hb, Wb) logits decoded from the posterior sample and "losses" (see losses.py).
         """
-        x = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
-        return self.decode(x, batch, samples, step, generator)
+        x, image_features = self.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"],
+                                         return_image_features=True)
+        out = self.decode(x, batch, samples, step, generator)
+        if "losses" in out:
+            add_image_losses(self.config, out["losses"], self.encoder.image_losses(image_features, batch))
+        return out
 
     def decode(self, x: torch.Tensor, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
