@@ -3,7 +3,7 @@
     python benchmarks/bench_model.py [--repeats R] [--threads T] [--json FILE] [--default-allocator]
 
 Eval mode, torch.inference_mode, batch 1, default 'tvb' and 'cvt' presets (4 cameras of 96x128,
-BEV 128x128). Reports TVB(K=4, N=30) / CVT (target <= 1.25), N=30 / N=1 (<= 1.15) and
+BEV 128x128). Reports TVB(K=4, N=30) / CVT (target <= 1.84, the paper's 35 against 19 FPS), N=30 / N=1 (<= 1.15) and
 K=6 / K=0 (<= 1.05). The flow does not run at inference, so K changes parameters only.
 """
 

@@ -25,7 +25,7 @@ from coperc.allocator import keep_freed_memory
 from coperc.models.checkpoint import build_model
 from coperc.models.config import PRESETS
 
-TARGETS = {"tvb_over_cvt": 1.25, "n30_over_n1": 1.15, "k6_over_k0": 1.05}
+TARGETS = {"tvb_over_cvt": 1.84, "n30_over_n1": 1.15, "k6_over_k0": 1.05}
 
 
 def _batch(cameras: int, height: int, width: int, scenario: str | Path | None) -> dict[str, torch.Tensor]:
