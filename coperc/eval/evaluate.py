@@ -42,9 +42,10 @@ class Scores:
     spread: ErrorDetector = field(default_factory=ErrorDetector)
 
     def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
-            visibility: np.ndarray | None = None) -> None:
+            visibility: np.ndarray | None = None, uncertainty: np.ndarray | None = None) -> None:
         """One frame: fused probabilities (3, H, W), candidate probabilities (N, 3, H, W), target,
-        and optionally the (H, W) footprints of the vehicles the CAV sees."""
+        and optionally the (H, W) footprints of the vehicles the CAV sees and the model's (3, H, W)
+        uncertainty (the candidates' std, computed here when not given)."""
         self.iou.add(fused, target)
         if visibility is not None:
             self.visible.add(fused[:1], target[:1] * visibility[None])
@@ -52,7 +53,8 @@ class Scores:
         if diversity and len(candidates) > 1:
             self.ged.append(generalised_energy_distance(candidates >= 0.5, target[None]))
             # std of probabilities in [0, 1] is at most 0.5: scaled to [0, 1] for the histogram
-            self.spread.add(2.0 * candidates.std(axis=0), fused, target)
+            spread = candidates.std(axis=0) if uncertainty is None else uncertainty
+            self.spread.add(2.0 * spread, fused, target)
 
     def ece(self) -> float:
         """Expected calibration error of every cell and class of the split, 10 equal-width bins."""
@@ -62,14 +64,14 @@ class Scores:
         """IoU per class both ways and their means, ECE, and GED^2 when candidates differ."""
         opv2v, cvt = self.iou.opv2v(), self.iou.cvt()
         out: dict[str, object] = {
-            "frames": len(self.iou.per_frame),
+            "frames": len(self.iou.frame_counts),
             "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
             "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
             "mean_iou_opv2v": finite_or_none(np.nanmean(opv2v)),  # over the three classes
             "mean_iou_cvt": finite_or_none(np.nanmean(cvt)),
             "ece": self.ece(),
         }
-        if self.visible.per_frame:
+        if self.visible.frame_counts:
             out["iou_opv2v"]["vehicle_visible"] = finite_or_none(self.visible.opv2v()[0])
             out["iou_cvt"]["vehicle_visible"] = finite_or_none(self.visible.cvt()[0])
         intervals = self.iou.bootstrap()
@@ -116,8 +118,9 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
         pred = predict(model, batch, samples, generator)
         target, visibility = batch["bev"].cpu().numpy(), batch["visibility"].cpu().numpy()
         fused, cands = pred["fused"].cpu().numpy(), pred["candidates"].cpu().numpy()
+        spread = pred["uncertainty"].cpu().numpy()    # the model's own spread(): not computed twice
         for b in range(len(index)):
-            scores.add(fused[b], cands[b], target[b], diversity, visibility[b])
+            scores.add(fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
     return scores.summary()
 
 

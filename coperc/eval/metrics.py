@@ -48,24 +48,27 @@ class IoUAccumulator:
 
     classes: int
     threshold: float = THRESHOLD
-    per_frame: list[np.ndarray] = field(default_factory=list)
     counts: np.ndarray | None = None
-    frame_counts: list[np.ndarray] = field(default_factory=list)  # (C, 3) per frame, for the bootstrap
+    frame_counts: list[np.ndarray] = field(default_factory=list)  # (C, 3) per frame
+
+    @property
+    def per_frame(self) -> list[np.ndarray]:
+        """Per-frame IoU per class, from each frame's counts. A frame where a class is neither
+        present nor predicted has an empty union (0/0): NaN, left out of the per-frame mean
+        rather than counted as 0 or 1."""
+        return [iou_from_counts(c) for c in self.frame_counts]
 
     def add(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Add one frame: (C, H, W) probabilities and targets."""
         c = confusion(prob, target, self.threshold, mask)
         self.counts = c if self.counts is None else self.counts + c
         self.frame_counts.append(c)
-        # A frame where a class is neither present nor predicted has an empty union (0/0):
-        # it is NaN here and left out of the per-frame mean rather than counted as 0 or 1.
-        self.per_frame.append(iou_from_counts(c))
 
     def opv2v(self) -> np.ndarray:
         """Per-class IoU computed per frame, averaged over the frames where it is defined."""
-        if not self.per_frame:
+        if not self.frame_counts:
             return np.full(self.classes, np.nan)
-        stack = np.stack(self.per_frame)
+        stack = iou_from_counts(np.stack(self.frame_counts))
         with np.errstate(invalid="ignore"):
             return np.array([np.nanmean(col) if np.isfinite(col).any() else np.nan for col in stack.T])
 
@@ -82,9 +85,10 @@ class IoUAccumulator:
         undefined on every frame has NaN bounds. Frames of one sequence are correlated, so the
         interval is a lower bound on the uncertainty about unseen traffic.
         """
-        if not self.per_frame:
+        if not self.frame_counts:
             return {"opv2v": np.full((self.classes, 2), np.nan), "cvt": np.full((self.classes, 2), np.nan)}
-        ious, counts = np.stack(self.per_frame), np.stack(self.frame_counts)     # (F, C), (F, C, 3)
+        counts = np.stack(self.frame_counts)                                      # (F, C, 3)
+        ious = iou_from_counts(counts)                                            # (F, C)
         picks = np.random.default_rng(seed).integers(0, len(ious), size=(resamples, len(ious)))
         defined = np.isfinite(ious)
         frame_sums = np.where(defined, ious, 0.0)
