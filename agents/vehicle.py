@@ -6,12 +6,12 @@ It publishes one payload per bandwidth level of the sweep, plus a report of what
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from collections import Counter
 
-from coperc.comm.bus import BusError, keys
+from coperc.comm import keys
+from coperc.comm.bus_errors import BusError
 from coperc.config import load_scenario
 from coperc.models.checkpoint import CheckpointError, load
 from coperc.runtime import protocol
@@ -53,16 +53,14 @@ def main(argv: list[str] | None = None) -> int:
     protocol.stop_on_signals()
     protocol.set_up_model_process(args.threads)
     scn = load_scenario(args.scenario)
-    if args.seed is not None:
-        scn = dataclasses.replace(scn, seed=args.seed)
     is_ego = args.every_ego or args.slot == scn.cavs.ego
     node = VehicleNode(scn, load(args.checkpoint or checkpoint_of(scn)), args.run, args.slot, send_own=is_ego,
                        send_levels=args.every_ego or not is_ego)
     with protocol.open_bus(args) as bus:
         frames = bus.subscribe(keys.world(args.run), maxsize=protocol.PIPELINE_DEPTH + 8, on_full="drop_newest")
-        ended = bus.subscribe(protocol.end_key(args.run), maxsize=4)
+        ended = bus.subscribe(keys.end(args.run), maxsize=4)
         bus.declare_liveliness("vehicle", args.slot)
-        report_key = protocol.vehicle_report_key(args.run, args.slot)
+        report_key = keys.vehicle_report(args.run, args.slot)
         done, dropped = -1, Counter()
         while done < args.frames - 1:
             item = frames.get(timeout=1.0)
@@ -87,7 +85,7 @@ def main(argv: list[str] | None = None) -> int:
             if out is not None:
                 t0 = time.perf_counter()
                 for kind, level, data in out.messages:
-                    bus.put(protocol.payload_key(args.run, out.cav_id, kind, level), data)
+                    bus.put(keys.payload(args.run, out.cav_id, kind, level), data)
                 out.timing_ms["bus_ms"] = 1e3 * (time.perf_counter() - t0)
                 report.update(cav=out.cav_id, messages=len(out.messages), timing_ms=out.timing_ms)
             bus.put(report_key, protocol.dump(report))

@@ -8,12 +8,12 @@ frames ahead of the ego's last acknowledged frame.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import sys
 import time
 from collections import Counter
 
-from coperc.comm.bus import BusError, keys
+from coperc.comm import keys
+from coperc.comm.bus_errors import BusError
 from coperc.config import load_scenario
 from coperc.runtime import protocol
 from coperc.sim.state import encode_frame
@@ -49,13 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     protocol.stop_on_signals()
     scn = load_scenario(args.scenario)
-    if args.seed is not None:
-        scn = dataclasses.replace(scn, seed=args.seed)
     with protocol.open_bus(args) as bus:  # listen first: the others are dialling already
         world = World(scn)
         bus.declare_liveliness("world", 0)
         pacing = Pacing()
-        bus.subscribe(protocol.ack_key(args.run), lambda item: pacing.on_ack(item.payload))
+        bus.subscribe(keys.ack(args.run), lambda item: pacing.on_ack(item.payload))
         expected = {("vehicle", str(k)) for k in range(scn.cavs.count)} | {("ego", "0")}
         bus.wait_for_agents(expected, timeout=protocol.STARTUP_TIMEOUT_S)
         publisher = bus.publisher(keys.world(args.run))
@@ -70,7 +68,7 @@ def main(argv: list[str] | None = None) -> int:
                 time.sleep(0.002)
             pacing.published = frame.index   # before the put: the ego may ack it at once
             publisher.put(encode_frame(frame))
-        bus.put(protocol.end_key(args.run), protocol.end_message(args.frames, pacing.dropped))
+        bus.put(keys.end(args.run), protocol.end_message(args.frames, pacing.dropped))
         # Stay on the bus until the ego is done, so late joiners still find the hub.
         while pacing.acked < args.frames - 1 and ("ego", "0") in bus.alive_agents("ego"):
             time.sleep(0.1)

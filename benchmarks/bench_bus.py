@@ -22,7 +22,9 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from coperc.comm.bus import Bus, BusConfig, free_port, keys  # noqa: E402
+from coperc.comm import keys  # noqa: E402
+from coperc.comm.bus import Bus  # noqa: E402
+from coperc.comm.bus_config import BusConfig, free_port  # noqa: E402
 
 RUN = "bench"
 SIZES = {  # name: bytes on the wire (96-byte header + body), docs/wire-format.md

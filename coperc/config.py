@@ -20,10 +20,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
+from coperc.errors import CopercError
+from coperc.validate import bounds_text, expected, key_path, out_of_bounds, read_yaml, unknown_keys
 
 
-class ScenarioError(ValueError):
+class ScenarioError(CopercError, ValueError):
     """A scenario file is malformed; the message names the file and the key path."""
 
 
@@ -246,42 +247,41 @@ def _convert(value: Any, tp: Any, where: str, base: Path | None) -> Any:
                 return _convert(value, arg, where, base)
             except ScenarioError as exc:
                 errors.append(exc)
-        raise errors[0] if len(errors) == 1 else ScenarioError(
-            f"{where}: expected {_type_name(tp)}, got {value!r}")
+        raise errors[0] if len(errors) == 1 else ScenarioError(expected(where, _type_name(tp), value))
     if origin is Literal:
         if value not in typing.get_args(tp):
-            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+            raise ScenarioError(expected(where, _type_name(tp), value))
         return value
     if origin is tuple:
         if not isinstance(value, list):
-            raise ScenarioError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+            raise ScenarioError(expected(where, _type_name(tp), value))
         item = typing.get_args(tp)[0]
         return tuple(_convert(v, item, f"{where}[{i}]", base) for i, v in enumerate(value))
     if origin is dict:
         if not isinstance(value, dict):
-            raise ScenarioError(f"{where}: expected a mapping, got {value!r}")
+            raise ScenarioError(expected(where, "a mapping", value))
         return dict(value)
     if dataclasses.is_dataclass(tp):
         return _build(tp, value, where, base)
     if tp is bool:
         if not isinstance(value, bool):
-            raise ScenarioError(f"{where}: expected true or false, got {value!r}")
+            raise ScenarioError(expected(where, "true or false", value))
         return value
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            raise ScenarioError(f"{where}: expected an integer, got {value!r}")
+            raise ScenarioError(expected(where, "an integer", value))
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-            raise ScenarioError(f"{where}: expected a number, got {value!r}")
+            raise ScenarioError(expected(where, "a number", value))
         return float(value)
     if tp is str:
         if not isinstance(value, str):
-            raise ScenarioError(f"{where}: expected a string, got {value!r}")
+            raise ScenarioError(expected(where, "a string", value))
         return value
     if tp is Path:
         if not isinstance(value, str):
-            raise ScenarioError(f"{where}: expected a file path, got {value!r}")
+            raise ScenarioError(expected(where, "a file path", value))
         path = Path(value)
         if not path.is_absolute() and base is not None:
             path = base / path
@@ -294,16 +294,13 @@ def _convert(value: Any, tp: Any, where: str, base: Path | None) -> Any:
 def _check_range(value: Any, meta: dict, where: str) -> None:
     """Check a number, or each number of a list (named `where[i]`), against the field's bounds."""
     items = enumerate(value) if isinstance(value, tuple) else ((None, value),)
-    lo, hi = meta.get("lo"), meta.get("hi")
+    lo, hi, lo_open = meta.get("lo"), meta.get("hi"), meta.get("lo_open", False)
     for i, v in items:
         if not isinstance(v, (int, float)) or isinstance(v, bool):
             continue
-        below = lo is not None and (v <= lo if meta.get("lo_open") else v < lo)
-        if below or (hi is not None and v > hi):
-            left = "(" if meta.get("lo_open") else "["
+        if out_of_bounds(v, lo, hi, lo_open):
             at = where if i is None else f"{where}[{i}]"
-            raise ScenarioError(f"{at}: expected a value in {left}{lo}, {hi}]{meta.get('hint', '')}, "
-                                f"got {v!r}")
+            raise ScenarioError(expected(at, f"a value in {bounds_text(lo, hi, lo_open)}{meta.get('hint', '')}", v))
 
 
 def _build(cls: type, data: Any, where: str, base: Path | None) -> Any:
@@ -311,17 +308,15 @@ def _build(cls: type, data: Any, where: str, base: Path | None) -> Any:
     if data is None:
         data = {}
     if not isinstance(data, dict):
-        raise ScenarioError(f"{where or 'top level'}: expected a mapping ({cls.__name__}), got {data!r}")
+        raise ScenarioError(expected(where or "top level", f"a mapping ({cls.__name__})", data))
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if f.name != "source"}
     unknown = [k for k in data if k not in fields]
     if unknown:
-        prefix = f"{where}." if where else ""
-        raise ScenarioError(f"{prefix}{unknown[0]}: unknown key; expected one of "
-                            + ", ".join(sorted(fields)))
+        raise ScenarioError(unknown_keys([key_path(where, k) for k in unknown], fields))
     kwargs = {}
     for name, value in data.items():
-        key = f"{where}.{name}" if where else name
+        key = key_path(where, name)
         converted = _convert(value, hints[name], key, base)
         _check_range(converted, fields[name].metadata, key)
         kwargs[name] = converted
@@ -382,24 +377,23 @@ def _check_env_config(scn: Scenario) -> None:
             _check_range(_convert(config[key], tp, where, None), meta, where)
     vehicle_type = config.get("other_vehicles_type")
     if vehicle_type is not None and not _CLASS_PATH.fullmatch(vehicle_type):
-        raise ScenarioError(f"env.config.other_vehicles_type: expected a dotted class path such as "
-                            f"'highway_env.vehicle.behavior.IDMVehicle', got {vehicle_type!r}")
+        raise ScenarioError(expected("env.config.other_vehicles_type", "a dotted class path such as "
+                                     "'highway_env.vehicle.behavior.IDMVehicle'", vehicle_type))
     available = vehicles_available(scn.env.id, config)
     if available is not None and scn.cavs.count > available[0]:
         most, why = available
-        raise ScenarioError(f"cavs.count: expected at most {most}, the vehicles {scn.env.id} puts on the "
-                            f"road ({why}), got {scn.cavs.count}")
+        raise ScenarioError(expected("cavs.count", f"at most {most}, the vehicles {scn.env.id} puts on the "
+                                     f"road ({why})", scn.cavs.count))
 
 
 def _cross_checks(scn: Scenario) -> None:
     if scn.cavs.ego >= scn.cavs.count:
-        raise ScenarioError(f"cavs.ego: expected an index below cavs.count ({scn.cavs.count}), "
-                            f"got {scn.cavs.ego}")
+        raise ScenarioError(expected("cavs.ego", f"an index below cavs.count ({scn.cavs.count})", scn.cavs.ego))
     names = [m.name for m in scn.cameras.mounts]
     if not names:
         raise ScenarioError("cameras.mounts: expected at least one camera")
     if len(set(names)) != len(names):
-        raise ScenarioError(f"cameras.mounts: camera names must be unique, got {names}")
+        raise ScenarioError(expected("cameras.mounts", "unique camera names", names))
     if not scn.appearance.lighting:
         raise ScenarioError("appearance.lighting: expected at least one of 'day', 'dusk', 'night'")
     if not scn.fusion.strategies:
@@ -418,68 +412,10 @@ def parse_scenario(data: Any, source: Path | None = None) -> Scenario:
     return dataclasses.replace(scn, source=source)
 
 
-class _ScenarioLoader(yaml.SafeLoader):
-    """yaml's SafeLoader, except that a key given twice in one mapping is a ScenarioError naming
-    its key path and both lines (SafeLoader silently keeps the last one)."""
-
-    def construct_document(self, node: yaml.Node) -> Any:
-        self._root = node
-        return super().construct_document(node)
-
-    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict:
-        if isinstance(node, yaml.MappingNode):
-            first_line: dict[Any, int] = {}
-            for key_node, _ in node.value:  # the node's own keys; `<<` merges may be overridden
-                if not isinstance(key_node, yaml.ScalarNode) or key_node.tag == "tag:yaml.org,2002:merge":
-                    continue
-                key = self.construct_object(key_node)
-                line = key_node.start_mark.line + 1
-                if key in first_line:
-                    parent = _node_path(self._root, node, "")
-                    where = f"{parent}.{key}" if parent else str(key)
-                    raise ScenarioError(f"{where}: duplicate key at line {line} (first at line "
-                                        f"{first_line[key]}); expected each key once")
-                first_line[key] = line
-        return super().construct_mapping(node, deep=deep)
-
-
-def _node_path(at: yaml.Node, target: yaml.Node, path: str, seen: set[int] | None = None) -> str | None:
-    """The key path ('' for the document) of node `target` under node `at`, or None if absent."""
-    seen = set() if seen is None else seen
-    if at is target:
-        return path
-    if id(at) in seen:
-        return None
-    seen.add(id(at))
-    if isinstance(at, yaml.MappingNode):
-        children = [(f"{path}.{k.value}" if path else str(k.value), v) for k, v in at.value]
-    elif isinstance(at, yaml.SequenceNode):
-        children = [(f"{path}[{i}]", v) for i, v in enumerate(at.value)]
-    else:
-        return None
-    for child_path, child in children:
-        found = _node_path(child, target, child_path, seen)
-        if found is not None:
-            return found
-    return None
-
-
 def load_scenario(path: str | Path) -> Scenario:
     """Read and validate a scenario file; every problem is a ScenarioError naming the file."""
     path = Path(path)
-    if not path.is_file():
-        raise ScenarioError(f"{path}: scenario file not found")
-    try:
-        data = yaml.load(path.read_text(encoding="utf-8"), Loader=_ScenarioLoader)
-    except ScenarioError as exc:
-        raise ScenarioError(f"{path}: {exc}") from None
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        at = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
-        problem = getattr(exc, "problem", None) or str(exc)
-        raise ScenarioError(f"{path}: malformed YAML{at}: {problem}") from None
-    except UnicodeDecodeError:
-        raise ScenarioError(f"{path}: not a UTF-8 text file") from None
+    data = read_yaml(path, ScenarioError, missing="scenario file not found", unique_keys=True)
     if data is None:
         raise ScenarioError(f"{path}: the file is empty")
     return parse_scenario(data, path)

@@ -36,19 +36,20 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import yaml
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
+from coperc.errors import CopercError
 from coperc.eval.evaluate import evaluate
-from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS, build_feature_fusion
+from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS, build_feature_fusion
 from coperc.models import checkpoint
 from coperc.models.config import PRESETS, ModelConfig
 from coperc.models.coop import CooperativeTVB
 from coperc.progress import progress
+from coperc.validate import expected, read_yaml, unknown_keys
 
 
-class TrainConfigError(ValueError):
+class TrainConfigError(CopercError, ValueError):
     """A training config file is missing, malformed, or holds a bad value."""
 
 
@@ -75,11 +76,14 @@ class TrainConfig:
                                    # every vehicle in range. Validation always scores "all". With
                                    # `fusion`: the vehicles any CAV sees (the ego's visibility_corp).
     fusion: str = ""               # feature fusion of a cooperative TVB ("" = single agent), one of
-                                   # coperc.fusion.learned.KNOWN_FEATURE_FUSIONS
+                                   # coperc.models.feature_fusion.KNOWN_FEATURE_FUSIONS
     fusion_options: dict[str, Any] = field(default_factory=dict)  # kwargs of build_feature_fusion
     max_agents: int = 5            # agents per cooperative group, ego included
     comm_range_m: float = 70.0     # peers farther from the ego than this are not in its group
     init_from: str = ""            # checkpoint whose TVB weights the model starts from ("" = scratch)
+    encoder_from: str = ""         # checkpoint (TVB or CVT) whose cross-view encoder the model starts
+                                   # from, its BEV query resampled to this model's query grid; the
+                                   # paper's TVB is built on a trained CVT. Applied after init_from.
     freeze: list[str] = field(default_factory=list)  # TVB parts kept at init_from's weights
                                    # (encoder, prior, posterior, flow, decoder, head, fusion)
     augment_delayed: float = 0.0   # share of cooperative batches whose peers are late ...
@@ -108,18 +112,13 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
     one is named as "--<key>".
     """
     path = Path(path)
-    if not path.is_file():
-        raise TrainConfigError(f"{path}: no such training config")
-    try:
-        doc = yaml.safe_load(path.read_text()) or {}
-    except yaml.YAMLError as err:
-        raise TrainConfigError(f"{path}: not valid YAML ({err})") from None
+    doc = read_yaml(path, TrainConfigError, missing="no such training config") or {}
     if not isinstance(doc, dict):
         raise TrainConfigError(f"{path}: expected a mapping of settings, got {type(doc).__name__}")
     fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
     unknown = sorted(set(doc) - set(fields))
     if unknown:
-        raise TrainConfigError(f"{path}: unknown key(s) {unknown}; known: {sorted(fields)}")
+        raise TrainConfigError(f"{path}: {unknown_keys(unknown, fields)}")
     overrides = {k: v for k, v in (overrides or {}).items() if v is not None}
     doc = {**doc, **overrides}
 
@@ -129,16 +128,16 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
     defaults = TrainConfig()
     for key, value in doc.items():
         if key not in fields:
-            raise TrainConfigError(f"{where(key)}: unknown setting; known: {sorted(fields)}")
-        expected = type(getattr(defaults, key))
-        ok = isinstance(value, expected) or (expected is float and isinstance(value, int))
-        if not ok or isinstance(value, bool) != (expected is bool):
-            raise TrainConfigError(f"{where(key)}: expected {expected.__name__}, got {value!r}")
+            raise TrainConfigError(unknown_keys([where(key)], fields))
+        wanted = type(getattr(defaults, key))
+        ok = isinstance(value, wanted) or (wanted is float and isinstance(value, int))
+        if not ok or isinstance(value, bool) != (wanted is bool):
+            raise TrainConfigError(expected(where(key), wanted.__name__, value))
     config = TrainConfig(**doc)
     if config.kind not in ("tvb", "cvt", CooperativeTVB.kind):
-        raise TrainConfigError(f"{path}: kind: expected one of ['coop_tvb', 'cvt', 'tvb'], got {config.kind!r}")
+        raise TrainConfigError(expected(f"{path}: kind", "one of ['coop_tvb', 'cvt', 'tvb']", config.kind))
     if config.fusion and config.fusion not in KNOWN_FEATURE_FUSIONS:
-        raise TrainConfigError(f"{where('fusion')}: unknown feature fusion {config.fusion!r}; known: "
+        raise TrainConfigError(f"{where('fusion')}: unknown feature fusion {config.fusion!r}; expected one of "
                                f"{', '.join(KNOWN_FEATURE_FUSIONS)}")
     if config.kind == CooperativeTVB.kind and not config.fusion:
         raise TrainConfigError(f"{path}: kind: coop_tvb needs `fusion` (one of {', '.join(KNOWN_FEATURE_FUSIONS)})")
@@ -146,25 +145,28 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
         raise TrainConfigError(f"{where('fusion')}: cooperative training is for TVB; kind is 'cvt'")
     bad_parts = sorted(set(config.freeze) - set(checkpoint.TVB_PARTS))
     if bad_parts:
-        raise TrainConfigError(f"{path}: freeze: unknown part(s) {bad_parts}; TVB parts: "
+        raise TrainConfigError(f"{path}: freeze: unknown part(s) {bad_parts}; expected TVB parts among "
                                f"{', '.join(checkpoint.TVB_PARTS)}")
     if config.freeze and (config.kind == "cvt" or not config.init_from):
         raise TrainConfigError(f"{path}: freeze: frozen parts keep init_from's weights, so a TVB run "
                                f"with init_from is needed")
     if not (0.0 <= config.augment_delayed <= 1.0 and 0.0 <= config.augment_loss < 1.0 and config.augment_delay >= 1):
-        raise TrainConfigError(f"{path}: augment_delayed must be in [0, 1], augment_loss in [0, 1) and "
-                               f"augment_delay >= 1")
+        raise TrainConfigError(f"{path}: augment_*: expected augment_delayed in [0, 1], augment_loss in [0, 1) and "
+                               f"augment_delay >= 1, got {config.augment_delayed!r}, {config.augment_loss!r} and "
+                               f"{config.augment_delay!r}")
     if (config.augment_delayed or config.augment_loss) and not config.fusion:
         raise TrainConfigError(f"{path}: augment_*: channel augmentation is for cooperative runs (set fusion)")
-    if config.max_agents < 1 or config.comm_range_m < 0:
-        raise TrainConfigError(f"{path}: max_agents must be >= 1 and comm_range_m >= 0")
+    if config.max_agents < 1:
+        raise TrainConfigError(expected(f"{path}: max_agents", "at least 1", config.max_agents))
+    if config.comm_range_m < 0:
+        raise TrainConfigError(expected(f"{path}: comm_range_m", "at least 0", config.comm_range_m))
     if config.preset not in PRESETS:
-        raise TrainConfigError(f"{path}: preset: expected one of {sorted(PRESETS)}, got {config.preset!r}")
+        raise TrainConfigError(expected(f"{path}: preset", f"one of {sorted(PRESETS)}", config.preset))
     if config.vehicle_target not in ("all", "visible"):
-        raise TrainConfigError(f"{path}: vehicle_target: expected 'all' or 'visible', got {config.vehicle_target!r}")
+        raise TrainConfigError(expected(f"{path}: vehicle_target", "'all' or 'visible'", config.vehicle_target))
     for key in ("steps", "batch_size", "val_every", "val_samples"):
         if getattr(config, key) < 1:
-            raise TrainConfigError(f"{path}: {key}: expected at least 1, got {getattr(config, key)}")
+            raise TrainConfigError(expected(f"{path}: {key}", "at least 1", getattr(config, key)))
     try:
         model_config = config.model_config()
     except (TypeError, ValueError) as err:
@@ -267,6 +269,8 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     else:
         if config.init_from:
             init_weights(model, config.init_from, device)
+        if config.encoder_from:
+            init_encoder(model, config.encoder_from, device)
         if log_path.exists():
             log_path.unlink()
     if coop and "encoder" in config.freeze:
@@ -345,6 +349,27 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") 
         target.load_state_dict(source.state_dict())
     except RuntimeError as err:
         raise TrainConfigError(f"init_from: {path}: its weights do not fit this run's model config "
+                               f"({' '.join(str(err).split())[:400]})") from None
+
+
+def init_encoder(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:
+    """Start `model`'s cross-view encoder from the encoder of the checkpoint `path` (a TVB, CVT or
+    cooperative TVB). The learned BEV query is resampled bilinearly when the query grids differ
+    (a CVT's 1/8 query into TVB's 1/4); every other encoder weight must have the same shape."""
+    source = checkpoint.load(path, map_location=device).model
+    source = source.base if isinstance(source, CooperativeTVB) else source
+    target = model.base if isinstance(model, CooperativeTVB) else model
+    state = source.encoder.state_dict()
+    query_hw = target.encoder.query_hw
+    if source.encoder.query_hw != query_hw:
+        h, w = source.encoder.query_hw
+        grid = state["query"].T.reshape(1, -1, h, w)
+        resampled = torch.nn.functional.interpolate(grid, size=query_hw, mode="bilinear", align_corners=False)
+        state["query"] = resampled.reshape(grid.shape[1], -1).T.contiguous()
+    try:
+        target.encoder.load_state_dict(state)
+    except RuntimeError as err:
+        raise TrainConfigError(f"encoder_from: {path}: its encoder does not fit this run's model config "
                                f"({' '.join(str(err).split())[:400]})") from None
 
 

@@ -16,7 +16,10 @@ import zlib
 import numpy as np
 import pytest
 
-from coperc.comm.bus import Bus, BusConfig, BusError, BusTimeout, keys
+from coperc.comm import keys
+from coperc.comm.bus import Bus
+from coperc.comm.bus_config import BusConfig
+from coperc.comm.bus_errors import BusError, BusTimeout
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import DType, PayloadKind, WireError, decode_message, encode_message
 
@@ -122,23 +125,44 @@ def sender(cfg_json, key, sizes, out):
 
 def test_keys():
     assert keys.world("r1") == "coperc/r1/world"
-    assert keys.payload("r1", 3, PayloadKind.CONFIDENCE) == "coperc/r1/payload/3/confidence"
-    assert keys.payload("r1", 3, "features") == "coperc/r1/payload/3/features"
-    assert keys.payload("r1") == "coperc/r1/payload/*/*"
+    assert keys.payload("r1", 3, PayloadKind.CONFIDENCE, "L0") == "coperc/r1/payload/3/confidence/L0"
+    assert keys.payload("r1", 3, "features", keys.OWN_LEVEL) == "coperc/r1/payload/3/features/own"
+    assert keys.payload("r1") == "coperc/r1/payload/*/*/*"
+    assert keys.vehicle_report("r1", 2) == "coperc/r1/results/vehicle/2"
+    assert keys.vehicle_report("r1") == "coperc/r1/results/vehicle/*"
+    assert keys.progress("r1") == "coperc/r1/results/progress"
+    assert keys.ack("r1") == "coperc/r1/control/ack" and keys.end("r1") == "coperc/r1/control/end"
     assert keys.results("r1", "ego", 0) == "coperc/r1/results/ego/0"
     assert keys.results("r1") == "coperc/r1/results/**"
     assert keys.control("r1", "stop") == "coperc/r1/control/stop"
     assert keys.alive("r1", "vehicle", 2) == "coperc/r1/alive/vehicle/2"
     assert keys.everything("r1") == "coperc/r1/**"
-    assert keys.parse_payload("coperc/r1/payload/3/confidence") == ("r1", "3", "confidence")
+    assert keys.parse_payload(keys.payload("r1", 7, PayloadKind.CONFIDENCE, "L3")) == (7, "confidence", "L3")
+    for bad in ("coperc/r1/payload/3/confidence", "coperc/r1/payload/x/confidence/L0",
+                "coperc/r1/payload/\u00b2/confidence/L0", "coperc/r1/results/3/confidence/L0"):
+        with pytest.raises(keys.BadKey, match="not a payload key") as info:
+            keys.parse_payload(bad)
+        assert info.value.code == "bad_key"
     assert keys.parse_alive("coperc/r1/alive/ego/0") == ("r1", "ego", "0")
+    token = keys.subscriber_token("r1", "t_0", keys.payload("r1"))
+    assert keys.parse_subscriber_token(token) == ("t_0", "coperc/r1/payload/*/*/*")
+    with pytest.raises(keys.BadKey):
+        keys.parse_subscriber_token("coperc/r1/sub/t_0/not-hex")
     for bad in ("a/b", "**", "x$", ""):
-        with pytest.raises(BusError):
-            keys.payload("r1", bad, "confidence")
-    with pytest.raises(BusError):
+        with pytest.raises(keys.BadKey, match="vehicle id"):
+            keys.payload("r1", bad, "confidence", "L0")
+    with pytest.raises(keys.BadKey, match="run_id"):
         keys.world("run/with/slash")
-    with pytest.raises(BusError):
+    with pytest.raises(keys.BadKey, match="run_id"):
         keys.world("x" * 17)
+
+
+def test_level_names_round_trip():
+    assert [keys.level_name(i) for i in (0, 3, 12)] == ["L0", "L3", "L12"]
+    assert all(keys.level_index(keys.level_name(i)) == i for i in range(20))
+    for bad in (keys.OWN_LEVEL, "L", "L03", "L-1", "l3", "3", "L3/x"):
+        with pytest.raises(keys.BadKey, match="level name"):
+            keys.level_index(bad)
 
 
 def test_config_checks_and_roundtrip():
@@ -187,12 +211,12 @@ def test_payload_crosses_processes_intact():
     with Bus(hub) as bus, child(receiver, BusConfig.member("pay", hub.hub_endpoint).to_json(),
                                 [keys.payload("pay")], 2, out, True):
         expect(out, "ready")
-        pub = bus.publisher(keys.payload("pay", 3, PayloadKind.CONFIDENCE))
+        pub = bus.publisher(keys.payload("pay", 3, PayloadKind.CONFIDENCE, "L0"))
         assert pub.wait_for_subscribers(1, timeout=DEADLINE) >= 1
         pub.put(msg)
         pub.put(msg[:-1])  # one byte short: the receiver must refuse it
         got = expect(out, "msg")
-        assert got["key"] == "coperc/pay/payload/3/confidence" and got["seq"] == 0
+        assert got["key"] == "coperc/pay/payload/3/confidence/L0" and got["seq"] == 0
         assert got["size"] == len(msg) and got["crc"] == zlib.crc32(msg)
         assert (got["sender"], got["frame"], got["shape"]) == (3, 17, (3, 128, 128))
         assert got["pose"] == (10.5, -2.0, 0.25) and got["kind"] == PayloadKind.CONFIDENCE
@@ -291,11 +315,11 @@ def test_close_is_idempotent_and_final():
 
 
 def test_a_run_secret_drops_forged_and_moved_samples_and_counts_them():
-    from coperc.comm.bus import STAMP, auth_tag, new_secret
+    from coperc.comm.auth import STAMP, auth_tag, new_secret
 
     secret = new_secret()
     hub = BusConfig.hub("auth")
-    key, other = keys.payload("auth", 1, "confidence"), keys.payload("auth", 2, "confidence")
+    key, other = keys.payload("auth", 1, "confidence", "L0"), keys.payload("auth", 2, "confidence", "L0")
     with Bus(hub, secret=secret) as ego, Bus(BusConfig.member("auth", hub.hub_endpoint), secret=secret) as peer, \
             Bus(BusConfig.member("auth", hub.hub_endpoint)) as forger, \
             Bus(BusConfig.member("auth", hub.hub_endpoint), secret=new_secret()) as stranger:
@@ -318,13 +342,14 @@ def test_a_run_secret_drops_forged_and_moved_samples_and_counts_them():
                 got.append((item.key, item.payload))
         time.sleep(0.3)
         got += [(i.key, i.payload) for i in sub.drain()]
-        assert got == [(key, b"genuine"), (other, b"genuine")]
+        # two publishers' samples: Zenoh orders each publisher's own puts, not one against the other's
+        assert sorted(got) == [(key, b"genuine"), (other, b"genuine")]
         assert sub.stats.unauthenticated == 4 and ego.unauthenticated == 4
         zpub.undeclare()
 
 
 def test_run_secret_from_the_environment():
-    from coperc.comm.bus import SECRET_ENV, secret_from_env
+    from coperc.comm.auth import SECRET_ENV, secret_from_env
 
     assert secret_from_env({}) is None
     assert secret_from_env({SECRET_ENV: "ab" * 32}) == bytes([0xAB]) * 32

@@ -15,7 +15,7 @@ import yaml
 from coperc.cli import main
 from coperc.config import load_scenario
 from coperc.data.groups import GroupsInMemory
-from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS
+from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS
 from coperc.geometry import pose_matrix
 from coperc.models import PRESETS, CheckpointError, CooperativeTVB, ModelConfig, build_model, load, save
 from coperc.models.tvb import TVB

@@ -13,11 +13,9 @@ from coperc.fusion import (
     MaxFusion,
     MeanFusion,
     build_strategies,
-    masked_baf_logits,
-    warp,
-    warp_to_ego,
 )
 from coperc.geometry import BevGrid, invert, pose_matrix, transform_points
+from coperc.warp import warp, warp_to_ego
 from coperc.models.baf import BevAttentionFusion
 
 torch.set_num_threads(1)
@@ -202,8 +200,23 @@ def test_masked_baf_with_full_masks_is_the_module():
     module = _baf()
     probs = _probs(7, 3, H, W, seed=4)
     expected = module(probs[None])[0]
-    got = masked_baf_logits(module, probs, torch.ones(7, H, W, dtype=torch.bool))
+    got = module(probs[None], torch.ones(1, 7, H, W, dtype=torch.bool))[0]
     assert torch.allclose(got, expected, atol=1e-5)
+
+
+@torch.no_grad()
+def test_masked_baf_fuses_each_candidate_set_of_a_batch_on_its_own():
+    module = _baf()
+    probs = torch.stack([_probs(5, 3, H, W, seed=6), _probs(5, 3, H, W, seed=7)])
+    valid = torch.rand(2, 5, H, W, generator=torch.Generator().manual_seed(8)) > 0.3
+    valid[:, 0] = True
+    batched = module(probs, valid)
+    for b in range(2):
+        assert torch.allclose(batched[b], module(probs[b:b + 1], valid[b:b + 1])[0], atol=1e-5)
+    # a candidate counts nowhere it is invalid: changing it there changes nothing
+    changed = probs.clone()
+    changed[:, 1:] = torch.where(valid[:, 1:, None], changed[:, 1:], 1.0 - changed[:, 1:])
+    assert torch.allclose(module(changed, valid), batched, atol=1e-5)
 
 
 @torch.no_grad()

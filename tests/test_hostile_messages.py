@@ -18,17 +18,18 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import agents.ego as ego_agent
 import agents.vehicle as vehicle_agent
 import agents.world as world_agent
-from coperc.comm import wire
-from coperc.comm.bus import Received
+from coperc.comm import keys, wire
 from coperc.comm.codecs import CodecError, CodecSpec, ValueCodec, decode, encode
+from coperc.comm.keys import OWN_LEVEL
+from coperc.comm.pubsub import Received
 from coperc.comm.wire import DType, PayloadKind, WireError, decode_message, encode_message
 from coperc.config import load_scenario
 from coperc.models.config import PRESETS
 from coperc.runtime import protocol, run as run_module
-from coperc.runtime.vehicle import OWN_LEVEL
+from coperc.runtime.inbox import Inbox, expected
+from coperc.runtime.sweep import LinkSweep
 from coperc.sim.road import RoadGeometry
 from coperc.sim.state import StateError, decode_frame, encode_frame
 from coperc.sim.world import Appearance, VehicleState, WorldFrame
@@ -72,8 +73,8 @@ def scenario():
 
 @pytest.fixture()
 def inbox(scenario):
-    expect = ego_agent.expected(scenario, PRESETS["tvb"], FRAMES, [scenario.cavs.ego])
-    return ego_agent.Inbox(_FakeBus(), RUN, expect)
+    expect = expected(scenario, LinkSweep.of(scenario), PRESETS["tvb"], FRAMES, [scenario.cavs.ego])
+    return Inbox(_FakeBus(), RUN, expect)
 
 
 def _frame(index: int) -> WorldFrame:
@@ -96,7 +97,7 @@ def _received(key: str, payload: bytes) -> Received:
 
 def _payload(inbox, kind: PayloadKind, shape: tuple[int, ...], level: str = "L0", **kw) -> None:
     sender = kw.get("sender", 1)
-    inbox.take_payload(_received(protocol.payload_key(RUN, sender, kind, level), _message(kind, shape, **kw)))
+    inbox.take_payload(_received(keys.payload(RUN, sender, kind, level), _message(kind, shape, **kw)))
 
 
 def _report(**fields) -> bytes:
@@ -304,10 +305,18 @@ def test_amplification_is_refused_before_decompression(scenario, monkeypatch):
 
 def test_ego_counts_the_amplification_message(inbox, monkeypatch):
     monkeypatch.setattr(wire, "decode", lambda *a, **k: pytest.fail("the body was decoded"))
-    inbox.take_payload(_received(protocol.payload_key(RUN, 1, PayloadKind.CANDIDATES, "L0"), _bomb()))
+    inbox.take_payload(_received(keys.payload(RUN, 1, PayloadKind.CANDIDATES, "L0"), _bomb()))
     assert inbox.malformed == {"unknown_level": 1}   # a confidence run: no candidates on L0
-    inbox.take_payload(_received(protocol.payload_key(RUN, 1, PayloadKind.CANDIDATES, OWN_LEVEL), _bomb()))
+    inbox.take_payload(_received(keys.payload(RUN, 1, PayloadKind.CANDIDATES, OWN_LEVEL), _bomb()))
     assert inbox.malformed == {"unknown_level": 1, "wrong_shape": 1} and not inbox.messages
+
+
+def test_ego_counts_a_payload_key_of_the_wrong_shape(inbox):
+    data = _message(PayloadKind.CONFIDENCE, (3, 128, 128))
+    for key in (f"coperc/{RUN}/payload/1/confidence", f"coperc/{RUN}/payload/one/confidence/L0",
+                f"coperc/{RUN}/payload/\u00b2/confidence/L0", f"coperc/{RUN}/payload/{'9' * 5000}/confidence/L0"):
+        inbox.take_payload(_received(key, data))
+    assert inbox.malformed == {"bad_key": 4} and not inbox.messages
 
 
 def test_zlib_body_is_inflated_with_a_bound():

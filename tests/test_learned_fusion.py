@@ -1,11 +1,11 @@
-"""Feature-level fusion (coperc.fusion.learned): masking, invariances, gradients and a tiny fit."""
+"""Feature-level fusion (coperc.models.feature_fusion): masking, invariances, gradients and a tiny fit."""
 
 import numpy as np
 import pytest
 import torch
 from torch import nn
 
-from coperc.fusion.learned import (
+from coperc.models.feature_fusion import (
     KNOWN_FEATURE_FUSIONS,
     AttFuse,
     DiscoNet,
@@ -14,7 +14,7 @@ from coperc.fusion.learned import (
     V2VNet,
     build_feature_fusion,
 )
-from coperc.fusion.warp import warp
+from coperc.warp import warp
 from coperc.geometry import BevGrid, pose_matrix
 
 torch.set_num_threads(1)

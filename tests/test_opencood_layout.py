@@ -19,7 +19,8 @@ import yaml
 
 from coperc.cli import main
 from coperc.data.carla import opv2v_bev_to_vehicle
-from coperc.data.opv2v import BEV_FILES, VISIBILITY_FILES, Opv2vDataset, cav_folder_name
+from coperc.data.layout import BEV_FILES, VISIBILITY_FILES, cav_folder_name
+from coperc.data.opv2v import Opv2vDataset
 from coperc.geometry import BevGrid
 
 FIXTURE = Path(__file__).resolve().parent / "fixtures" / "opv2v"

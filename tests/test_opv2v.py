@@ -15,15 +15,10 @@ from torch.utils.data import DataLoader
 
 from coperc.config import Scenario
 from coperc.data.carla import lidar_to_camera_carla
-from coperc.data.opv2v import (
-    DatasetError,
-    DatasetWarning,
-    Opv2vDataset,
-    Opv2vGroupDataset,
-    vehicles_in_ego_frame,
-    write_frame,
-    write_protocol,
-)
+from coperc.data.annotation import vehicles_in_ego_frame
+from coperc.data.errors import DatasetError, DatasetWarning
+from coperc.data.opv2v import Opv2vDataset, Opv2vGroupDataset
+from coperc.data.writer import write_frame, write_protocol
 from coperc.geometry import BevGrid, invert, rotation_xyz, wrap_angle, yaw_of
 from coperc.sim.road import RoadGeometry
 from coperc.sim.sensors import CavObservation

@@ -10,7 +10,7 @@ import pytest
 
 from coperc.cli import main
 from coperc.config import load_scenario
-from coperc.data.opv2v import depth_png
+from coperc.data.writer import depth_png
 from coperc.sim.render import BUILDING, LANE, OTHER, PIXEL_CLASSES, ROAD, VEHICLE
 from coperc.sim.sensors import Sensors
 from coperc.sim.world import World

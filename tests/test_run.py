@@ -22,16 +22,17 @@ import pytest
 import torch
 import yaml
 
-from coperc.comm.bus import Bus, BusConfig, free_port, keys
+from coperc.comm import keys
+from coperc.comm.bus import Bus
+from coperc.comm.bus_config import BusConfig, free_port
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import PayloadKind, encode_message
 from coperc.config import FEATURE_LEVEL, load_scenario
 from coperc.models.checkpoint import build_model, load, save
 from coperc.models.coop import CooperativeTVB
 from coperc.models.config import PRESETS
-from coperc.runtime import protocol
-from coperc.runtime.ego import link_settings
-from coperc.runtime.run import RunError, run
+from coperc.runtime.run import RESOLVED_SCENARIO, RunError, run, write_resolved_scenario
+from coperc.runtime.sweep import LinkSweep
 from coperc.sim.state import StateError, decode_frame, encode_frame
 from coperc.sim.world import World
 
@@ -87,12 +88,34 @@ def test_world_state_round_trips_and_rejects_garbage():
 
 def test_sweep_settings_cover_every_list():
     scn = load_scenario(ROOT / "scenarios" / "intersection.yaml")
-    settings = link_settings(scn)
+    sweep = LinkSweep.of(scn)
+    settings = sweep.settings
     assert [s.bandwidth_mbps for s in settings if s.sweep == "bandwidth"] == list(scn.comm.bandwidth_mbps)
     assert [s.latency_ms for s in settings if s.sweep == "latency"] == list(scn.comm.latency_ms)
     assert [s.loss for s in settings if s.sweep == "loss"] == list(scn.comm.loss)
     assert len({s.id for s in settings}) == len(settings)
-    assert protocol.parse_payload_key(protocol.payload_key("r1", 7, PayloadKind.CONFIDENCE, "L3")) == (7, "confidence", "L3")
+    # one level per distinct bandwidth, unlimited included; each setting carries its level's messages
+    assert [level.name for level in sweep.levels] == [f"L{i}" for i in range(len(sweep.levels))]
+    assert len({level.bandwidth_mbps for level in sweep.levels}) == len(sweep.levels)
+    bandwidth_of = {level.name: level.bandwidth_mbps for level in sweep.levels}
+    assert all(bandwidth_of[s.level] == s.bandwidth_mbps for s in settings)
+    assert keys.parse_payload(keys.payload("r1", 7, PayloadKind.CONFIDENCE, "L3")) == (7, "confidence", "L3")
+
+
+def test_the_resolved_scenario_loads_back_equal(tmp_path, monkeypatch):
+    scenario = tiny_scenario(tmp_path, cavs=2)   # its checkpoints are absolute paths
+    scn = dataclasses.replace(load_scenario(scenario), seed=1234)
+    path = write_resolved_scenario(scn, tmp_path / "run" / RESOLVED_SCENARIO, str(scenario))
+    assert load_scenario(path) == dataclasses.replace(scn, source=path)
+    # a path relative to the given file names the same file read from the run folder
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "s.yaml").write_text("name: rel\nmodel: {checkpoint: ../tiny.pt}\n")
+    scn = load_scenario("sub/s.yaml")
+    back = load_scenario(write_resolved_scenario(scn, Path("elsewhere") / RESOLVED_SCENARIO, "sub/s.yaml"))
+    assert not scn.model.checkpoint.is_absolute()
+    assert back.model.checkpoint.samefile(scn.model.checkpoint)
+    assert dataclasses.replace(back, source=None, model=scn.model) == dataclasses.replace(scn, source=None)
 
 
 def test_run_is_deterministic_and_writes_the_report(tmp_path):
@@ -107,7 +130,7 @@ def test_run_is_deterministic_and_writes_the_report(tmp_path):
         assert (report.parent / "plots" / "iou_vs_bandwidth.png").is_file()
     first, second = outs
     names = list(scn.fusion.strategies)
-    assert len(first["results"]) == len(link_settings(scn)) * len(names)
+    assert len(first["results"]) == len(LinkSweep.of(scn).settings) * len(names)
     assert {r["strategy"] for r in first["results"]} == set(names)
     assert _without_wall_clock(first) == _without_wall_clock(second)
     by = {(r["setting"], r["strategy"]): r for r in first["results"]}
@@ -186,14 +209,14 @@ def test_killed_vehicle_and_fuzzed_messages_do_not_stop_the_run(tmp_path):
     # The world agent may take a while to listen on a loaded machine: dial patiently.
     member = dataclasses.replace(BusConfig.member(run_id, f"tcp/127.0.0.1:{port}"), connect_timeout_s=120)
     with Bus(member) as bus:
-        progress = bus.subscribe(protocol.progress_key(run_id), maxsize=256)
+        progress = bus.subscribe(keys.progress(run_id), maxsize=256)
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and thread.is_alive():
             item = progress.get(timeout=0.5)
             if item is not None and json.loads(item.payload)["frame"] >= 2:
                 break
         for data in junk:
-            bus.put(protocol.payload_key(run_id, 1, PayloadKind.CONFIDENCE, "L0"), data)
+            bus.put(keys.payload(run_id, 1, PayloadKind.CONFIDENCE, "L0"), data)
         pid = _pid_of(run_id, 2)
         assert pid is not None, "vehicle 2 is not running"
         os.kill(pid, signal.SIGKILL)
@@ -289,7 +312,7 @@ def test_forged_maps_on_an_authenticated_run_are_dropped_and_counted(tmp_path):
                                          pose=(0.0, 0.0, 0.0), kind=PayloadKind.CONFIDENCE,
                                          codec=CodecSpec(ValueCodec.FLOAT32), shape=ones.shape,
                                          body=encode(ones, CodecSpec(ValueCodec.FLOAT32)))
-                    bus.put(protocol.payload_key(run_id, cav, PayloadKind.CONFIDENCE, level), msg)
+                    bus.put(keys.payload(run_id, cav, PayloadKind.CONFIDENCE, level), msg)
                     forged += 1
     thread.join(timeout=300)
     clean = run(scn, str(scenario), tmp_path / "clean", frames=frames)
@@ -325,7 +348,7 @@ def test_a_closed_terminal_stops_every_agent_and_keeps_the_frames_scored(tmp_pat
                 argv = (entry / "cmdline").read_bytes()
             except OSError:
                 continue
-            if entry.name.isdigit() and b"agents." in argv and str(scenario).encode() in argv:
+            if entry.name.isdigit() and b"agents." in argv and str(out / RESOLVED_SCENARIO).encode() in argv:
                 left.append(int(entry.name))
         return left
 

@@ -92,3 +92,37 @@ def test_learning_rate_warms_up_then_decays():
     assert rates[0] < rates[config.warmup_steps - 1] == pytest.approx(config.lr)
     assert rates[-1] == pytest.approx(0.1 * config.lr, rel=0.01)
     assert all(a >= b for a, b in zip(rates[config.warmup_steps:], rates[config.warmup_steps + 1:]))
+
+
+def test_encoder_from_a_cvt_starts_the_tvb_encoder_with_its_query_resampled(tiny_model, tmp_path):
+    import dataclasses
+
+    import torch
+
+    from coperc.models import checkpoint
+    from coperc.models.config import PRESETS
+    from coperc.train import init_encoder
+
+    tvb_config = dataclasses.replace(PRESETS["tvb"], **{k: tuple(v) if isinstance(v, list) else v
+                                                         for k, v in tiny_model.items()})
+    cvt_config = dataclasses.replace(tvb_config, query_stride=tvb_config.query_stride * 2,
+                                     decoder_channels=(16, *tvb_config.decoder_channels))
+    torch.manual_seed(0)
+    cvt = checkpoint.build_model("cvt", cvt_config, None)
+    checkpoint.save(tmp_path / "cvt.pt", cvt, cvt_config)
+    tvb = checkpoint.build_model("tvb", tvb_config, None)
+    init_encoder(tvb, tmp_path / "cvt.pt")
+    source, target = cvt.encoder.state_dict(), tvb.encoder.state_dict()
+    for name, value in source.items():
+        if name != "query":
+            assert torch.equal(target[name], value), name
+    # the query, a (h w, C) grid of embeddings, is the CVT's upsampled 2x: 4x the cells, about
+    # the same mean embedding
+    h, w = cvt.encoder.query_hw
+    assert target["query"].shape == (4 * h * w, source["query"].shape[1])
+    assert torch.allclose(target["query"].mean(dim=0), source["query"].mean(dim=0), atol=0.05)
+    # an encoder of another shape is a clear error
+    wider = checkpoint.build_model("tvb", dataclasses.replace(tvb_config, embed_dim=2 * tvb_config.embed_dim,
+                                                              heads=tvb_config.heads), None)
+    with pytest.raises(TrainConfigError, match="encoder_from: .*cvt.pt: its encoder does not fit"):
+        init_encoder(wider, tmp_path / "cvt.pt")

@@ -30,8 +30,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from coperc.errors import CopercError
 
-class CodecError(ValueError):
+
+class CodecError(CopercError, ValueError):
     """An array that cannot be encoded, or a body that does not decode."""
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import zenoh
 
-from coperc.comm.bus import BusError
+from coperc.comm.bus_errors import BusError
 
 DEFAULT_LISTEN = ("tcp/0.0.0.0:7447",)
 _ENDPOINT = re.compile(r"(tcp|udp|tls|quic|ws|unixsock-stream)/\S+")

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from coperc.comm.codecs import CodecError, CodecSpec, body_size_bounds, decode
+from coperc.errors import CopercError
 
 MAGIC = b"CPRC"
 VERSION = 1
@@ -57,7 +58,7 @@ _NUMPY_DTYPE = {DType.FLOAT32: np.dtype(np.float32), DType.FLOAT16: np.dtype(np.
 _CONFIDENCE_SLACK = 1e-3
 
 
-class WireError(ValueError):
+class WireError(CopercError, ValueError):
     """A message that must be dropped; `code` is a short reason from ERROR_CODES."""
 
     def __init__(self, code: str, detail: str) -> None:

@@ -15,7 +15,8 @@ from typing import Literal
 
 import torch
 
-from coperc.data.opv2v import DatasetError, Opv2vDataset, Opv2vGroupDataset
+from coperc.data.errors import DatasetError
+from coperc.data.opv2v import Opv2vDataset, Opv2vGroupDataset
 from coperc.progress import progress
 
 

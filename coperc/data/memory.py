@@ -12,7 +12,8 @@ from pathlib import Path
 
 import torch
 
-from coperc.data.opv2v import DatasetError, Opv2vDataset
+from coperc.data.errors import DatasetError
+from coperc.data.opv2v import Opv2vDataset
 from coperc.progress import progress
 
 

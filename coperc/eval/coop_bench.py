@@ -42,15 +42,14 @@ from coperc.comm.wire import PayloadKind
 from coperc.data.groups import GroupsInMemory
 from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
 from coperc.eval.metrics import IoUAccumulator
-from coperc.fusion.feature_level import FeatureLevelFusion
-from coperc.fusion.strategies import (KNOWN_STRATEGIES, AgentFeatures, AgentMaps, FusionInput, FusionStrategy,
-                                      build_strategies)
-from coperc.fusion.warp import warp
+from coperc.fusion import (KNOWN_STRATEGIES, AgentFeatures, AgentMaps, FeatureLevelFusion, FusionInput,
+                           FusionStrategy, build_strategies)
 from coperc.models.config import NUM_CLASSES
 from coperc.models.coop import CooperativeTVB
 from coperc.models.cvt import CVT
 from coperc.models.tvb import TVB
 from coperc.progress import progress
+from coperc.warp import warp
 
 DEFAULT_BUDGETS: tuple[int | None, ...] = (None, 100_000, 30_000, 10_000, 3_000, 1_000)
 

@@ -1,8 +1,11 @@
-"""Fusion in the ego frame: warping (warp.py), map-level strategies (strategies.py) and learned
-feature-level strategies on warped BEV features (learned.py). `feature_level.FeatureLevelFusion`
-(a trained cooperative TVB behind the map-level strategies' interface) is imported from its
-module, not from here: it needs coperc.models, which itself imports this package."""
+"""The fusion strategies the ego runs, behind one interface (`FusionStrategy.fuse`).
 
+Map-level strategies (strategies.py) fuse confidence maps or candidates already warped into the
+ego frame; `FeatureLevelFusion` (feature_level.py) runs a trained cooperative TVB, whose learned
+intermediate fusion is a model part (coperc.models.feature_fusion), behind the same interface.
+"""
+
+from coperc.fusion.feature_level import FeatureLevelFusion
 from coperc.fusion.strategies import (
     KNOWN_STRATEGIES,
     AgentFeatures,
@@ -15,41 +18,19 @@ from coperc.fusion.strategies import (
     MaxFusion,
     MeanFusion,
     build_strategies,
-    masked_baf_logits,
 )
-from coperc.fusion.learned import (
-    KNOWN_FEATURE_FUSIONS,
-    AttFuse,
-    ConvGRUCell,
-    DiscoNet,
-    FCooper,
-    FeatureFusion,
-    V2VNet,
-    build_feature_fusion,
-)
-from coperc.fusion.warp import warp, warp_to_ego
 
 __all__ = [
-    "KNOWN_FEATURE_FUSIONS",
-    "AttFuse",
-    "ConvGRUCell",
-    "DiscoNet",
-    "FCooper",
-    "FeatureFusion",
-    "V2VNet",
-    "build_feature_fusion",
     "KNOWN_STRATEGIES",
     "AgentFeatures",
     "AgentMaps",
     "AttentionFusion",
     "CooperativeBAF",
     "EgoOnly",
+    "FeatureLevelFusion",
     "FusionInput",
     "FusionStrategy",
     "MaxFusion",
     "MeanFusion",
     "build_strategies",
-    "masked_baf_logits",
-    "warp",
-    "warp_to_ego",
 ]

@@ -1,6 +1,6 @@
 """Map-level fusion strategies behind one interface: `fuse(FusionInput) -> probabilities (3, H, W)`.
 
-Every input is already in the ego's frame (see coperc.fusion.warp). Each received agent comes
+Every input is already in the ego's frame (see coperc.warp). Each received agent comes
 with a valid mask: a cell outside its view is unknown and never counts, neither as zero nor as
 background. The ego is valid everywhere, so every cell has at least one contributor.
 
@@ -19,10 +19,10 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import torch
 
-from coperc.fusion.warp import warp_to_ego
 from coperc.geometry import BevGrid
-from coperc.models.baf import _EPS, BevAttentionFusion
+from coperc.models.baf import BevAttentionFusion
 from coperc.models.config import NUM_CLASSES
+from coperc.warp import warp_to_ego
 
 
 def _as_mask(valid: torch.Tensor) -> torch.Tensor:
@@ -70,7 +70,7 @@ class AgentMaps:
 class AgentFeatures:
     """One agent's BEV features (C, h, w) in its own vehicle frame (on the model's query grid),
     with its vehicle-to-ego transform (4, 4): what feature-level strategies fuse. They warp
-    the features themselves (`coperc.fusion.learned.FeatureFusion`)."""
+    the features themselves (`coperc.models.feature_fusion.FeatureFusion`)."""
 
     features: torch.Tensor
     to_ego: torch.Tensor
@@ -183,44 +183,11 @@ class AttentionFusion:
         return (weights[:, None] * torch.where(valid[:, None], maps, 0.0)).sum(dim=0)
 
 
-def masked_baf_logits(module: BevAttentionFusion, probs: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
-    """`BevAttentionFusion.forward` for one candidate set (N, 3, H, W) where candidate n counts only where valid[n] (N, H, W).
-
-    With every mask all True this is the module's own forward (tests check it to float
-    round-off). With masks, each step skips invalid cells:
-    - the pooled descriptor (per-class mean and max) of a candidate is taken over its valid cells,
-      so a peer's score reflects what it saw, not the size of its blind area;
-    - BAF's global weights g_n = softmax_n(score_n) become, per cell, a softmax over the
-      candidates valid there. Where all are valid this is exactly g_n; elsewhere the valid
-      candidates keep their relative weights (g_n / sum of the valid g_k): the BAF of the subset
-      that sees the cell. A candidate's weight is exactly 0 where it is invalid;
-    - invalid cells are zeroed before the spatial-attention conv, as the conv's zero padding
-      treats the map's own edge, so a peer's view boundary acts like a map edge.
-    The final conv over [M, A] still mixes neighbouring cells, so within kernel // 2 cells of a
-    peer's view boundary the result may differ from ego-only even on the ego-only side.
-    Returns logits (3, H, W).
-    """
-    valid = valid.to(device=probs.device, dtype=torch.bool)
-    filled = torch.where(valid[:, None], probs, 0.0)                                       # (N, 3, H, W)
-    count = valid.sum(dim=(1, 2)).clamp_min(1).to(probs.dtype)[:, None]                   # (N, 1)
-    mean_desc = filled.sum(dim=(2, 3)) / count
-    max_desc = torch.where(valid[:, None], probs, -torch.inf).amax(dim=(2, 3))
-    max_desc = torch.where(torch.isfinite(max_desc), max_desc, 0.0)                         # an all-invalid candidate
-    score = module.score(torch.cat([mean_desc, max_desc], dim=-1)).squeeze(-1)             # (N,)
-    weights = torch.where(valid, score[:, None, None], -torch.inf).softmax(dim=0)[:, None]  # (N, 1, H, W)
-    pooled = torch.stack([filled.mean(dim=1), filled.amax(dim=1)], dim=1)                   # (N, 2, H, W)
-    spatial = torch.relu(module.spatial(pooled))                                            # (N, 1, H, W)
-    weighted = weights * filled
-    mean = weighted.sum(dim=0)
-    attended = (weighted * spatial).sum(dim=0)
-    return torch.logit(mean, eps=_EPS) + module.out(torch.cat([mean, attended], dim=0)[None])[0]
-
-
 class CooperativeBAF:
     """The paper's BAF (Eq. 11-13) across vehicles: every agent's warped candidates form one candidate set.
 
     The module is typically the ego TVB's trained `model.fusion`. An agent's candidates count
-    only inside its valid mask (see `masked_baf_logits`). Each candidate is weighted on its own,
+    only inside its valid mask (`BevAttentionFusion.forward` with `valid`). Each candidate is weighted on its own,
     so the ego contributes in the same currency as its peers: its N candidates when every peer
     sent candidates, its own fused map when some peer sent a single confidence map (otherwise N
     ego candidates would outvote each peer's one map N to 1).
@@ -237,7 +204,7 @@ class CooperativeBAF:
         probs = torch.cat([ego] + [a.probs.to(ego.dtype) for a in inputs.agents], dim=0)
         ego_valid = torch.ones((ego.shape[0],) + tuple(ego.shape[-2:]), dtype=torch.bool, device=ego.device)
         valid = torch.cat([ego_valid] + [a.valid.expand(a.probs.shape[0], -1, -1) for a in inputs.agents], dim=0)
-        return torch.sigmoid(masked_baf_logits(self.module, probs, valid))
+        return torch.sigmoid(self.module(probs[None], valid[None])[0])
 
 
 KNOWN_STRATEGIES = ("ego", "mean", "max", "baf", "attention")

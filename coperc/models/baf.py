@@ -1,7 +1,8 @@
 """Fusion of N BEV candidates into one map: BEV attention fusion (BAF, paper Eq. 11-13) or a plain mean.
 
 Both take candidate confidence maps (probabilities, B x N x 3 x H x W, as they also arrive from
-peers) and return fused logits (B, 3, H, W). Everything BAF does per candidate is per cell or
+peers) and return fused logits (B, 3, H, W); BAF also fuses candidates that count only inside a
+mask (a peer's view, when the ego fuses across vehicles: coperc.fusion.strategies.CooperativeBAF). Everything BAF does per candidate is per cell or
 pooled, so its cost is linear in N and in the map size: no attention matrix over cells is formed.
 """
 
@@ -35,19 +36,43 @@ class BevAttentionFusion(nn.Module):
         nn.init.zeros_(self.out.weight)
         nn.init.zeros_(self.out.bias)
 
-    def forward(self, probs: torch.Tensor) -> torch.Tensor:
-        """candidate probabilities (B, N, 3, H, W) -> fused logits (B, 3, H, W)."""
-        descriptor = torch.cat([probs.mean(dim=(3, 4)), probs.amax(dim=(3, 4))], dim=-1)  # (B, N, 6)
-        g = self.score(descriptor).softmax(dim=1)[..., None, None]                       # (B, N, 1, 1, 1)
-        pooled = torch.stack([probs.mean(dim=2), probs.amax(dim=2)], dim=2)               # (B, N, 2, H, W)
+    def forward(self, probs: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+        """candidate probabilities (B, N, 3, H, W) -> fused logits (B, 3, H, W).
+
+        valid (B, N, H, W) bool, optional: candidate n counts only where valid[:, n] (a peer's
+        candidates outside its view, when BAF fuses across vehicles). With every mask True the
+        result is the unmasked one to float round-off. With masks, each step skips invalid cells:
+        - a candidate's pooled descriptor (per-class mean and max) is taken over its valid cells,
+          so a peer's score reflects what it saw, not the size of its blind area;
+        - the global weights g_n = softmax_n(score_n) become, per cell, a softmax over the
+          candidates valid there: where all are valid exactly g_n, elsewhere the BAF of the subset
+          that sees the cell. A candidate's weight is exactly 0 where it is invalid;
+        - invalid cells are zeroed before the spatial-attention conv, as its zero padding treats
+          the map's own edge, so a peer's view boundary acts like a map edge.
+        The final conv over [M, A] still mixes neighbouring cells, so within kernel // 2 cells of a
+        peer's view boundary the result may differ from the ego's alone even on the ego's side.
+        """
+        if valid is None:
+            descriptor = torch.cat([probs.mean(dim=(3, 4)), probs.amax(dim=(3, 4))], dim=-1)  # (B, N, 6)
+            g = self.score(descriptor).softmax(dim=1)[..., None, None]                       # (B, N, 1, 1, 1)
+            filled = probs
+        else:
+            valid = valid.to(device=probs.device, dtype=torch.bool)
+            filled = torch.where(valid[:, :, None], probs, 0.0)                             # (B, N, 3, H, W)
+            count = valid.sum(dim=(2, 3)).clamp_min(1).to(probs.dtype)[..., None]           # (B, N, 1)
+            max_desc = torch.where(valid[:, :, None], probs, -torch.inf).amax(dim=(3, 4))
+            max_desc = torch.where(torch.isfinite(max_desc), max_desc, 0.0)                 # an all-invalid candidate
+            score = self.score(torch.cat([filled.sum(dim=(3, 4)) / count, max_desc], dim=-1)).squeeze(-1)
+            g = torch.where(valid, score[..., None, None], -torch.inf).softmax(dim=1)[:, :, None]  # (B, N, 1, H, W)
+        pooled = torch.stack([filled.mean(dim=2), filled.amax(dim=2)], dim=2)              # (B, N, 2, H, W)
         s = torch.relu(self.spatial(pooled.flatten(0, 1))).unflatten(0, probs.shape[:2])  # (B, N, 1, H, W)
-        weighted = g * probs
+        weighted = g * filled
         mean = weighted.sum(dim=1)
         attended = (weighted * s).sum(dim=1)
         return torch.logit(mean, eps=_EPS) + self.out(torch.cat([mean, attended], dim=1))
 
 
-class MeanFusion(nn.Module):
+class CandidateMean(nn.Module):
     """The ablation without BAF: the plain mean of the candidates' probabilities (Monte-Carlo mean)."""
 
     def forward(self, probs: torch.Tensor) -> torch.Tensor:

@@ -29,6 +29,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from coperc.errors import CopercError
 from coperc.models.config import ModelConfig
 from coperc.models.coop import CooperativeTVB
 from coperc.models.cvt import CVT
@@ -49,7 +50,7 @@ def shipped_coop_checkpoint(fusion: str) -> Path:
 TVB_PARTS = ("encoder", "prior", "posterior", "flow", "decoder", "head", "fusion")
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(CopercError, RuntimeError):
     """A checkpoint is missing, unreadable, or does not fit its own config."""
 
 

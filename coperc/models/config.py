@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from coperc.geometry import BevGrid
+from coperc.validate import expected
 
 NUM_CLASSES = 3  # channel order: 0 vehicle, 1 drivable area, 2 lane
 
@@ -93,51 +94,51 @@ class ModelConfig:
                                    # estimate is below this many nats (free bits on the whole latent)
 
     def __post_init__(self) -> None:
-        def bad(field: str, why: str) -> ValueError:
-            return ValueError(f"ModelConfig.{field}: {why} (got {getattr(self, field)!r})")
+        def bad(field: str, what: str) -> ValueError:
+            return ValueError(expected(f"ModelConfig.{field}", what, getattr(self, field)))
 
         for name in ("bev_height", "bev_width", "embed_dim", "heads", "mlp_ratio", "latent_dim",
                      "head_channels", "samples", "train_samples", "baf_hidden", "attention_chunk"):
             if getattr(self, name) < 1:
-                raise bad(name, "must be >= 1")
+                raise bad(name, "at least 1")
         if self.bev_resolution <= 0:
-            raise bad("bev_resolution", "must be > 0")
+            raise bad("bev_resolution", "a value > 0")
         if self.embed_dim % self.heads:
-            raise bad("embed_dim", f"must be divisible by heads={self.heads}")
+            raise bad("embed_dim", f"a multiple of heads={self.heads}")
         if not _is_power_of_two(self.query_stride) or self.query_stride < 2:
-            raise bad("query_stride", "must be a power of two >= 2")
+            raise bad("query_stride", "a power of two >= 2")
         if self.bev_height % self.query_stride or self.bev_width % self.query_stride:
-            raise bad("query_stride", f"must divide the grid {self.bev_height}x{self.bev_width}")
+            raise bad("query_stride", f"a divisor of the grid {self.bev_height}x{self.bev_width}")
         if len(self.decoder_channels) != int(math.log2(self.query_stride)):
-            raise bad("decoder_channels", f"needs log2(query_stride)={int(math.log2(self.query_stride))} entries")
+            raise bad("decoder_channels", f"log2(query_stride)={int(math.log2(self.query_stride))} entries")
         if not self.attend_strides or any(s not in (4, 8, 16, 32) for s in self.attend_strides):
-            raise bad("attend_strides", "entries must be among the backbone strides 4, 8, 16, 32")
+            raise bad("attend_strides", "entries among the backbone strides 4, 8, 16, 32")
         if self.neck_strides and (any(s not in (4, 8, 16, 32) for s in self.neck_strides)
                                   or tuple(self.attend_strides) != (min(self.neck_strides),)):
-            raise bad("neck_strides", "entries among 4, 8, 16, 32, and attend_strides must then be "
-                      "(the finest of them,): the layer attends to the merged map")
+            raise bad("neck_strides", "entries among 4, 8, 16, 32, with attend_strides (the finest of them,) "
+                      "since the layer attends to the merged map")
         if not self.pillar_heights or any(not -5.0 <= z <= 20.0 for z in self.pillar_heights):
-            raise bad("pillar_heights", "needs at least one height, each in [-5, 20] metres")
+            raise bad("pillar_heights", "at least one height, each in [-5, 20] metres")
         if len(self.backbone_widths) != 4 or len(self.backbone_blocks) != 4 or min(self.backbone_blocks) < 1:
-            raise bad("backbone_blocks", "backbone_widths and backbone_blocks need 4 entries, blocks >= 1")
+            raise bad("backbone_blocks", "4 entries in backbone_widths and in backbone_blocks, blocks >= 1")
         if not self.latent_channels:
-            raise bad("latent_channels", "needs at least one residual block")
+            raise bad("latent_channels", "at least one residual block")
         down = 2 ** (len(self.latent_channels) - 1)
         if (self.bev_height // self.query_stride) % down or (self.bev_width // self.query_stride) % down:
-            raise bad("latent_channels", f"{len(self.latent_channels)} blocks halve the query grid "
-                      f"{len(self.latent_channels) - 1} times; it must stay whole")
+            raise bad("latent_channels", f"blocks that keep the query grid whole ({len(self.latent_channels)} "
+                      f"blocks halve it {len(self.latent_channels) - 1} times)")
         if not 0 <= self.flow_steps <= 8:
-            raise bad("flow_steps", "must be in 0..8")
+            raise bad("flow_steps", "a value in [0, 8]")
         if self.head_layers < 0:
-            raise bad("head_layers", "must be >= 0")
+            raise bad("head_layers", "at least 0")
         if self.baf_kernel < 1 or self.baf_kernel % 2 == 0:
-            raise bad("baf_kernel", "must be odd")
+            raise bad("baf_kernel", "an odd number >= 1")
         if len(self.pos_weight) != NUM_CLASSES:
-            raise bad("pos_weight", f"needs {NUM_CLASSES} entries")
+            raise bad("pos_weight", f"{NUM_CLASSES} entries")
         for name in ("l1", "l2", "l3", "iou_weight", "fused_weight", "focal_gamma", "free_nats",
                      "kl_warmup_steps", "image_depth_weight", "image_class_weight"):
             if getattr(self, name) < 0:
-                raise bad(name, "must be >= 0")
+                raise bad(name, "at least 0")
 
     # --- derived geometry -----------------------------------------------------------------
     @property

@@ -2,7 +2,7 @@
 
 Every present agent's cameras go through the one shared TVB encoder (each agent in its own
 vehicle frame), the agents' BEV features x (on `ModelConfig.query_grid`) are fused in the
-ego's frame by a `coperc.fusion.learned.FeatureFusion` (F-Cooper, AttFuse, V2VNet, DiscoNet),
+ego's frame by a `coperc.models.feature_fusion.FeatureFusion` (F-Cooper, AttFuse, V2VNet, DiscoNet),
 and the rest of TVB (`TVB.decode`: prior, decoder, candidates, BAF, losses) runs once on the
 fused features. Outputs are TVB's, for the ego.
 
@@ -18,7 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from coperc.fusion.learned import KNOWN_FEATURE_FUSIONS, FeatureFusion, build_feature_fusion
+from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS, FeatureFusion, build_feature_fusion
 from coperc.models.config import ModelConfig
 from coperc.models.tvb import TVB
 

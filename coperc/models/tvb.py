@@ -11,7 +11,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from coperc.models.baf import BevAttentionFusion, MeanFusion
+from coperc.models.baf import BevAttentionFusion, CandidateMean
 from coperc.models.cflow import ConditionalPlanarFlow, LatentEncoder, gaussian_sample
 from coperc.models.config import NUM_CLASSES, ModelConfig
 from coperc.models.decoder import BevDecoder
@@ -65,7 +65,7 @@ class TVB(nn.Module):
                    ConditionalPlanarFlow(cfg.latent_dim, cfg.flow_steps, dim),
                    decoder,
                    LatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers),
-                   BevAttentionFusion(cfg.baf_hidden, cfg.baf_kernel) if cfg.use_baf else MeanFusion())
+                   BevAttentionFusion(cfg.baf_hidden, cfg.baf_kernel) if cfg.use_baf else CandidateMean())
 
     def forward(self, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:

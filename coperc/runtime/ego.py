@@ -31,10 +31,11 @@ from coperc.comm.wire import Message
 from coperc.config import FEATURE_LEVEL, Scenario
 from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
 from coperc.eval.metrics import IoUAccumulator
+from coperc.eval.results import ResultRow
 from coperc.fusion import AgentFeatures, AgentMaps, FusionInput, FusionStrategy
 from coperc.geometry import BevGrid, invert, pose_matrix
 from coperc.models.config import NUM_CLASSES
-from coperc.runtime.vehicle import bandwidth_levels, latent_seed, level_name
+from coperc.runtime.sweep import LinkSetting, LinkSweep
 from coperc.sim.bev import bev_ground_truth
 from coperc.sim.world import WorldFrame
 
@@ -44,38 +45,6 @@ MAX_AGE_S = 1.0  # older messages are not fused: a second-old map is more wrong 
 def _digest(array: np.ndarray) -> bytes:
     """A short hash of an array's values (with its shape), to recognise the same payload."""
     return hashlib.blake2b(np.ascontiguousarray(array).tobytes() + str(array.shape).encode(), digest_size=16).digest()
-
-
-@dataclass(frozen=True)
-class LinkSetting:
-    """One point of the sweep: a bandwidth level with one latency and one loss rate."""
-
-    id: str
-    sweep: str
-    bandwidth_mbps: float | None
-    latency_ms: float
-    loss: float
-    level: int
-
-    def as_dict(self) -> dict[str, object]:
-        """The setting's fields for results.json."""
-        return {"id": self.id, "sweep": self.sweep, "bandwidth_mbps": self.bandwidth_mbps,
-                "latency_ms": self.latency_ms, "loss": self.loss}
-
-
-def link_settings(scenario: Scenario) -> list[LinkSetting]:
-    """The sweep: every bandwidth at the first latency and loss; every latency and every loss
-    at unlimited bandwidth (with the first value of the other)."""
-    comm = scenario.comm
-    levels = bandwidth_levels(scenario)
-    base_latency, base_loss = comm.latency_ms[0], comm.loss[0]
-    out = [LinkSetting(f"bw={'inf' if bw is None else f'{bw:g}'}", "bandwidth", bw, base_latency, base_loss,
-                       levels.index(bw)) for bw in comm.bandwidth_mbps]
-    out += [LinkSetting(f"lat={lat:g}", "latency", None, lat, base_loss, levels.index(None))
-            for lat in comm.latency_ms]
-    out += [LinkSetting(f"loss={loss:g}", "loss", None, base_latency, loss, levels.index(None))
-            for loss in comm.loss]
-    return out
 
 
 @dataclass
@@ -102,11 +71,12 @@ class _LinkStats:
 class EgoNode:
     """Fuses and scores every strategy under every link setting, frame after frame."""
 
-    def __init__(self, scenario: Scenario, strategies: list[FusionStrategy], seed: int) -> None:
+    def __init__(self, scenario: Scenario, strategies: list[FusionStrategy], sweep: LinkSweep) -> None:
         self.scenario = scenario
         self.strategies = strategies
         self.grid = BevGrid(scenario.bev.cells, scenario.bev.cells, scenario.bev.resolution)
-        self.settings = link_settings(scenario)
+        self.sweep = sweep
+        self.settings = sweep.settings
         self.dt = 1.0 / scenario.frame_rate
         comm = scenario.comm
         self.map_kind = scenario.fusion.payload
@@ -117,13 +87,12 @@ class EgoNode:
             latency_ms=setting_of[sid].latency_ms, jitter_ms=comm.jitter_ms,
             bandwidth_mbps=setting_of[sid].bandwidth_mbps, loss=setting_of[sid].loss,
             burst_length=comm.burst_length, range_m=comm.range_m, pose_noise=comm.pose_noise.enabled,
-            sigma_xy_m=comm.pose_noise.sigma_xy_m, sigma_yaw_deg=comm.pose_noise.sigma_yaw_deg), seed)
+            sigma_xy_m=comm.pose_noise.sigma_xy_m, sigma_yaw_deg=comm.pose_noise.sigma_yaw_deg), sweep.seed)
             for sid, kind in links}
         # per (setting, payload kind), per link (receiver, sender): its messages in the air or newest arrived
         self.in_flight: dict[tuple[str, str], dict[tuple[int, int], list[_InFlight]]] = {k: {} for k in links}
         self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
         self.links = {k: _LinkStats() for k in links}
-        self.seed = seed
         self.timing_ms: Counter = Counter()
 
     @torch.inference_mode()
@@ -151,7 +120,7 @@ class EgoNode:
                 raise ValueError("feature-level strategies need the ego's own BEV features")
             own = [AgentFeatures(torch.from_numpy(own_features), torch.eye(4))]
         inputs_base = dict(ego=torch.from_numpy(own_candidates), ego_fused=torch.from_numpy(own_fused),
-                           seed=latent_seed(self.seed, frame.index, ego_cav))
+                           seed=self.sweep.latent_seed(frame.index, ego_cav))
         deadline = frame.time + self.dt
         world_to_ego = invert(ego_pose)
         placed: dict[tuple, AgentMaps | AgentFeatures] = {}
@@ -218,7 +187,7 @@ class EgoNode:
     def _transmit(self, setting: LinkSetting, kind: str, frame: WorldFrame, ego_cav: int, ego, received) -> None:
         channel, stats = self.channels[(setting.id, kind)], self.links[(setting.id, kind)]
         for sender in sorted(received):
-            msg = received[sender].get(f"{level_name(setting.level)}/{kind}")
+            msg = received[sender].get(f"{setting.level}/{kind}")
             if msg is None:
                 stats.not_sent += 1
                 continue
@@ -240,8 +209,8 @@ class EgoNode:
             self.in_flight[(setting.id, kind)].setdefault((ego_cav, sender), []).append(
                 _InFlight(delivery.arrival_time, msg, pose))
 
-    def results(self) -> list[dict[str, object]]:
-        """One row per (setting, strategy) in the results.json schema."""
+    def results(self) -> list[ResultRow]:
+        """One row per (setting, strategy), as results.json records them."""
         rows = []
         for setting in self.settings:
             for strategy in self.strategies:
@@ -250,15 +219,15 @@ class EgoNode:
                 acc = self.scores[(setting.id, strategy.name)]
                 opv2v, cvt = acc.opv2v(), acc.cvt()
                 sends = strategy.name != "ego"
-                rows.append({
-                    "setting": setting.id, "strategy": strategy.name, "payload": kind if sends else None,
-                    "iou_opv2v": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
-                    "iou_cvt": {n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
-                    "mean_iou": finite_or_none(np.nanmean(opv2v)) if np.isfinite(opv2v).any() else None,
-                    "bytes_per_frame": (stats.wire_bytes / stats.sent if stats.sent else 0.0) if sends else None,
-                    "codec": stats.codecs.most_common(1)[0][0] if sends and stats.codecs else None,
-                    "codecs": dict(stats.codecs) if sends else {},
-                    "delivered": stats.delivered, "late": stats.late, "lost": stats.lost,
-                    "out_of_range": stats.out_of_range, "not_sent": stats.not_sent,
-                })
+                rows.append(ResultRow(
+                    setting=setting.id, strategy=strategy.name, payload=kind if sends else None,
+                    iou_opv2v={n: finite_or_none(v) for n, v in zip(CLASS_NAMES, opv2v)},
+                    iou_cvt={n: finite_or_none(v) for n, v in zip(CLASS_NAMES, cvt)},
+                    mean_iou=finite_or_none(np.nanmean(opv2v)) if np.isfinite(opv2v).any() else None,
+                    bytes_per_frame=(stats.wire_bytes / stats.sent if stats.sent else 0.0) if sends else None,
+                    codec=stats.codecs.most_common(1)[0][0] if sends and stats.codecs else None,
+                    codecs=dict(stats.codecs) if sends else {},
+                    delivered=stats.delivered, late=stats.late, lost=stats.lost,
+                    out_of_range=stats.out_of_range, not_sent=stats.not_sent,
+                ))
         return rows

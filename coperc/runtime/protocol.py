@@ -1,8 +1,9 @@
-"""How the agents of one run talk: keys, small JSON control messages, pacing, shared options.
+"""How the agents of one run talk: small JSON control messages, pacing, shared options.
 
-Array payloads use the binary wire format (coperc/comm/wire.py); world frames use
-coperc/sim/state.py; everything else (a vehicle's per-frame report, the ego's acknowledgements
-and progress) is small UTF-8 JSON defined here. Nothing is unpickled.
+Keys are built and parsed by coperc/comm/keys.py; array payloads use the binary wire format
+(coperc/comm/wire.py); world frames use coperc/sim/state.py; everything else (a vehicle's
+per-frame report, the ego's acknowledgements and progress) is small UTF-8 JSON defined here.
+Nothing is unpickled.
 """
 
 from __future__ import annotations
@@ -16,8 +17,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Any
 
-from coperc.comm.bus import Bus, BusConfig, keys, secret_from_env
-from coperc.comm.wire import PayloadKind, PayloadLimits
+from coperc.comm.auth import secret_from_env
+from coperc.comm.bus import Bus
+from coperc.comm.bus_config import BusConfig
+from coperc.comm.wire import PayloadLimits
+from coperc.errors import CopercError
 
 if TYPE_CHECKING:
     from coperc.config import Scenario
@@ -37,7 +41,7 @@ STARTUP_TIMEOUT_S = 180.0   # agents import torch and load a checkpoint on 2 sha
 FRAME_TIMEOUT_S = 120.0     # one frame of every agent, worst case
 
 
-class ProtocolError(ValueError):
+class ProtocolError(CopercError, ValueError):
     """A control message that is not the JSON object expected; `code` names the reason for the
     receiver's drop counts."""
 
@@ -49,45 +53,12 @@ class ProtocolError(ValueError):
 _NAME = re.compile(r"[a-z][a-z0-9_:]{0,47}")
 
 
-def payload_key(run_id: str, cav: int, kind: PayloadKind, level: str) -> str:
-    """coperc/<run>/payload/<vehicle>/<kind>/<level>: one bandwidth level's message."""
-    return f"{keys.payload(run_id, cav, kind)}/{level}"
-
-
-def parse_payload_key(key: str) -> tuple[int, str, str]:
-    """(vehicle id, kind name, level) of a payload key (ProtocolError if it is not one)."""
-    parts = str(key).split("/")
-    if len(parts) != 6 or parts[2] != "payload" or not parts[3].isdigit():
-        raise ProtocolError(f"not a payload key: {key!r}", "bad_key")
-    return int(parts[3]), parts[4], parts[5]
-
-
 def payload_limits(scenario: Scenario, model: ModelConfig) -> PayloadLimits:
     """The exact payload shapes of a run: maps on the scenario's grid, at most its samples of
     candidates, and (when it has feature-level strategies) the BEV features `model` encodes."""
     cells, grid = scenario.bev.cells, model.query_grid
     features = (model.embed_dim, grid.height, grid.width) if scenario.fusion.feature_level else None
     return PayloadLimits((cells, cells), scenario.model.samples, features)
-
-
-def vehicle_report_key(run_id: str, slot: int) -> str:
-    """Where vehicle slot `slot` reports each finished frame."""
-    return keys.results(run_id, "vehicle", slot)
-
-
-def ack_key(run_id: str) -> str:
-    """Where the ego acknowledges each finished frame (the world paces itself on it)."""
-    return keys.control(run_id, "ack")
-
-
-def end_key(run_id: str) -> str:
-    """Where the world says the last frame has been published."""
-    return keys.control(run_id, "end")
-
-
-def progress_key(run_id: str) -> str:
-    """Where the ego reports progress and, at the end, where the report is."""
-    return keys.results(run_id, "progress")
 
 
 def dump(doc: dict[str, Any]) -> bytes:
@@ -216,7 +187,6 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("scenario", metavar="SCENARIO", help="scenario YAML file (the same for every agent)")
     parser.add_argument("--run", required=True, metavar="RUN_ID", help="run id shared by every agent of the run")
     parser.add_argument("--frames", type=int, required=True, help="frames the run lasts")
-    parser.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     where = parser.add_mutually_exclusive_group(required=True)
     where.add_argument("--listen", metavar="ENDPOINT", help="listen here (the hub: e.g. tcp/127.0.0.1:7447)")
     where.add_argument("--connect", metavar="ENDPOINT", help="connect to the hub or a Zenoh router here")

@@ -3,6 +3,9 @@ processes on one Zenoh bus, show progress, and stop every process it started, wh
 
 Each agent is `python -m agents.<role> ...`, exactly what `coperc agent <role> ...` runs by
 hand: a fresh interpreter (spawned, never forked), its own torch threads, its own bus session.
+Every agent reads the run's scenario from one file the launcher writes into the run folder
+(`write_resolved_scenario`: the seed and any other override applied), so all of them run the
+very scenario the launcher checked.
 """
 
 from __future__ import annotations
@@ -17,12 +20,18 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
-from coperc.comm.bus import SECRET_ENV, Bus, BusConfig, free_port, new_secret
+import yaml
+
+from coperc.comm import keys
+from coperc.comm.auth import SECRET_ENV, new_secret
+from coperc.comm.bus import Bus
+from coperc.comm.bus_config import BusConfig, free_port
 from coperc.config import Scenario
-from coperc.fusion import FusionStrategy, build_strategies
-from coperc.fusion.feature_level import FeatureLevelFusion
+from coperc.errors import CopercError
+from coperc.files import write_text_atomic
+from coperc.fusion import FeatureLevelFusion, FusionStrategy, build_strategies
 from coperc.models.baf import BevAttentionFusion
 from coperc.models.checkpoint import WEIGHTS_DIR, load, shipped_coop_checkpoint
 from coperc.models.coop import CooperativeTVB, shares_encoder
@@ -31,10 +40,11 @@ from coperc.runtime import protocol
 
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
 # what a run writes into its folder: `--force` removes these and nothing else
-RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs")
+RESOLVED_SCENARIO = "scenario.yaml"
+RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs", RESOLVED_SCENARIO)
 
 
-class RunError(RuntimeError):
+class RunError(CopercError, RuntimeError):
     """The run could not start or could not complete; the message says why."""
 
 
@@ -107,6 +117,30 @@ def preflight(scenario: Scenario, checkpoint: Path, connect: str | None) -> None
             raise RunError(f"--connect {connect}: nothing answers there ({err})") from None
 
 
+def _document(value: Any) -> Any:
+    """A scenario's value as its YAML file writes it; file paths absolute, so that they name the
+    same files read from the run folder."""
+    if dataclasses.is_dataclass(value):
+        return {f.name: _document(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (tuple, list)):
+        return [_document(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _document(v) for k, v in value.items()}
+    if isinstance(value, Path):
+        return str(value.absolute())
+    return value
+
+
+def write_resolved_scenario(scenario: Scenario, path: Path, given: str) -> Path:
+    """Write `scenario` (read from the file `given`, then overridden) as a scenario file every
+    agent loads: `load_scenario(path)` gives it back, its `source` aside (the file it was read from)
+    and its file paths made absolute."""
+    doc = _document(scenario)
+    del doc["source"]   # not a key of the file: the loader sets it
+    header = f"# The scenario of this run, as every agent reads it: {given} with the run's overrides applied.\n"
+    return write_text_atomic(path, header + yaml.safe_dump(doc, sort_keys=False, allow_unicode=True))
+
+
 def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | None) -> Agent:
     log = logs / f"{name}.log"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -164,6 +198,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
         authenticate: bool = True) -> Path:
     """Run the scenario for `frames` frames; returns the report's path (RunError if it failed).
 
+    `scenario` is what every agent runs (written to `out`/scenario.yaml for them to read);
+    `scenario_path` is the file it was read from, which results.json and the report name.
     `on_progress(frame, frames)` is called as the ego finishes frames. `run_id` and `port` (of
     the embedded hub on loopback) are chosen freshly unless given. `threads`: torch CPU threads
     of each agent; one each is best when the agents outnumber the cores
@@ -193,7 +229,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
     out.mkdir(parents=True, exist_ok=True)
     logs = out / "logs"
     logs.mkdir(exist_ok=True)
-    common = [scenario_path, "--run", run_id, "--frames", str(frames), "--seed", str(scenario.seed),
+    resolved = write_resolved_scenario(scenario, out / RESOLVED_SCENARIO, scenario_path)
+    common = [str(resolved), "--run", run_id, "--frames", str(frames),
               "--threads", str(threads)] + (["--every-ego"] if every_ego else [])
     agents: list[Agent] = []
     interrupted = False
@@ -204,8 +241,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
             agents.append(_spawn(f"vehicle{slot}", "agents.vehicle",
                                  common + member_where + ["--slot", str(slot), "--checkpoint", str(checkpoint)], logs,
                                  secret))
-        ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out)],
-                     logs, secret)
+        ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out),
+                                                                  "--scenario-file", scenario_path], logs, secret)
         agents.append(ego)
         _watch(watcher, run_id, agents, ego, frames, on_progress, secret)
     except KeyboardInterrupt:
@@ -227,7 +264,7 @@ def _watch(config: BusConfig, run_id: str, agents: list[Agent], ego: Agent, fram
     message that is not one (a frame that is not an integer in 0..frames) is dropped and counted."""
     dropped = 0
     with Bus(config, secret=secret) as bus:
-        progress = bus.subscribe(protocol.progress_key(run_id), maxsize=1024, on_full="drop_oldest")
+        progress = bus.subscribe(keys.progress(run_id), maxsize=1024, on_full="drop_oldest")
         done = -1
         while ego.process.poll() is None:
             for item in progress.drain():

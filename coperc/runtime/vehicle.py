@@ -19,36 +19,17 @@ import torch
 
 from coperc.comm.budget import bytes_per_frame, choose_representation
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
+from coperc.comm.keys import OWN_LEVEL
 from coperc.comm.wire import PayloadKind, encode_message
 from coperc.config import Scenario
 from coperc.models.checkpoint import Checkpoint
+from coperc.runtime.sweep import LinkSweep
 from coperc.sim.camera import CameraRig
 from coperc.sim.render import Renderer
 from coperc.sim.world import WorldFrame
 
-OWN_LEVEL = "own"
 _OWN_CODEC = CodecSpec(ValueCodec.FLOAT16)
 _OWN_FEATURES_CODEC = CodecSpec(ValueCodec.FLOAT32)   # features have no [0, 1] range to keep float16 exact
-
-
-def latent_seed(scenario_seed: int, frame_index: int, cav: int) -> int:
-    """The seed of the latent draws for one vehicle's frame: a rerun gives the same candidates,
-    and the ego's feature-level strategies draw theirs from the same seed."""
-    return (scenario_seed * 1_000_003 + frame_index) * 1_009 + cav
-
-
-def bandwidth_levels(scenario: Scenario) -> list[float | None]:
-    """The distinct link bandwidths (Mbps, None: unlimited) a run evaluates, in scenario order."""
-    levels: list[float | None] = []
-    for bw in (*scenario.comm.bandwidth_mbps, None):
-        if bw not in levels:
-            levels.append(bw)
-    return levels
-
-
-def level_name(index: int) -> str:
-    """The key suffix of bandwidth level `index`."""
-    return f"L{index}"
 
 
 @dataclass
@@ -75,7 +56,10 @@ class VehicleNode:
         self.renderer = Renderer(self.rig, scenario.cameras.max_distance, scenario.seed)
         self.kind = PayloadKind.CANDIDATES if scenario.fusion.payload == "candidates" else PayloadKind.CONFIDENCE
         self.send_features = bool(scenario.fusion.feature_level)
-        self.budgets = [bytes_per_frame(bw, scenario.frame_rate) for bw in bandwidth_levels(scenario)]
+        self.sweep = LinkSweep.of(scenario)
+        # (level name, bytes a frame's message may take at that level's bandwidth)
+        self.budgets = [(level.name, bytes_per_frame(level.bandwidth_mbps, scenario.frame_rate))
+                        for level in self.sweep.levels]
         self.samples = scenario.model.samples
         k = torch.from_numpy(self.rig.intrinsics).float()[None]
         self._geometry = {"intrinsics": k, "cam_to_ego": torch.from_numpy(self.rig.cam_to_vehicle).float()[None]}
@@ -93,7 +77,7 @@ class VehicleNode:
         t1 = time.perf_counter()
         images = torch.from_numpy(views.images).permute(0, 3, 1, 2).float().div_(255.0)[None]
         # Latent draws seeded by (scenario seed, frame, vehicle): a rerun gives the same candidates.
-        generator = torch.Generator().manual_seed(latent_seed(self.scenario.seed, frame.index, cav))
+        generator = torch.Generator().manual_seed(self.sweep.latent_seed(frame.index, cav))
         features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
         out = self.model.decode(features, {}, samples=self.samples, generator=generator)
         candidates = torch.sigmoid(out["candidates"][0]).numpy()
@@ -123,12 +107,12 @@ class VehicleNode:
             sent = [(self.kind, candidates if self.kind == PayloadKind.CANDIDATES else fused)]
             if self.send_features:
                 sent.append((PayloadKind.FEATURES, features))
-            for index, budget in enumerate(self.budgets):
+            for level, budget in self.budgets:
                 for kind, array in sent:
                     decision = choose_representation(array, kind, budget)
                     if decision.sent:
                         message = encode_message(kind=kind, codec=decision.codec, shape=decision.shape,
                                                  body=decision.body, **header)
-                        out.messages.append((kind, level_name(index), message))
+                        out.messages.append((kind, level, message))
         out.timing_ms["encode_ms"] = 1e3 * (time.perf_counter() - t0)
         return out

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from coperc.errors import CopercError
 from coperc.sim.road import LaneLine, LineKind, RoadGeometry
 from coperc.sim.world import Appearance, Box, VehicleState, WorldFrame
 
@@ -23,7 +24,7 @@ MAX_STATE_BYTES = 16 * 1024 * 1024
 MAX_INDEX = 0xFFFFFFFF  # frame and episode indices fit the wire header's u32 frame field
 
 
-class StateError(ValueError):
+class StateError(CopercError, ValueError):
     """A world-state message that is not valid JSON of the expected form."""
 
 

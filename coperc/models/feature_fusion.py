@@ -7,7 +7,7 @@ One interface for every strategy:
 Agent 0 is the ego; `present` masks padded or absent agents; each agent's features are on its
 own copy of `grid` (typically `ModelConfig.query_grid`, where TVB's BEV feature x lives) and
 `agent_to_ego` is the per-agent transform of docs/conventions.md. `FeatureFusion.forward` warps every agent
-into the ego frame with `coperc.fusion.warp.warp` (the code used at run time) and hands the
+into the ego frame with `coperc.warp.warp` (the code used at run time) and hands the
 strategy's `combine` the warped features and mask = present & valid-after-warp.
 
 Masking contract, kept by every strategy: a masked (agent, cell) never contributes, neither as
@@ -16,7 +16,7 @@ zero nor as its contents (which are zeroed before `combine`, so NaN padding cann
 contributor; a cell with none (only if the ego's transform is not the identity) carries no
 agent's features (FCooper and DiscoNet give 0 there).
 Convolutions treat an agent's view boundary like a map edge (zeros beyond), as
-`masked_baf_logits` does.
+BAF's masked path does (coperc.models.baf).
 """
 
 from __future__ import annotations
@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from coperc.fusion.warp import warp
 from coperc.geometry import BevGrid
+from coperc.warp import warp
 
 
 def _masked_softmax(scores: torch.Tensor, mask: torch.Tensor, dim: int) -> torch.Tensor:

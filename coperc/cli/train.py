@@ -1,0 +1,45 @@
+"""`coperc train`: train TVB, the CVT baseline or a cooperative TVB."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from coperc.cli.common import torch_device
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    """Add `train` to the command line."""
+    p = subparsers.add_parser("train", help="train TVB or the CVT baseline on an OPV2V-layout dataset",
+                              description="Train the model a training config (configs/*.yaml) describes on "
+                                          "DATA/train, validating on DATA/validate. OUT gets log.jsonl, "
+                                          "curves.png, last.pt (for --resume) and best.pt (weights to ship). "
+                                          "With --fusion, a cooperative TVB is trained on groups of CAVs "
+                                          "(by default the ego and up to 4 peers within 70 m) whose BEV "
+                                          "features it fuses.")
+    p.add_argument("--config", required=True, help="training config YAML (see configs/)")
+    p.add_argument("--data", required=True, help="dataset root with train/ and validate/ splits")
+    p.add_argument("--out", required=True, help="output folder for logs and checkpoints")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to train (default cpu)")
+    p.add_argument("--fusion", default=None, metavar="NAME",
+                   help="train a cooperative TVB with this feature fusion: fcooper, attfuse, v2vnet or "
+                        "disconet (overrides the config's `fusion`)")
+    p.add_argument("--init-from", default=None, metavar="CHECKPOINT",
+                   help="start from the weights of this TVB checkpoint (overrides the config's `init_from`)")
+    p.add_argument("--seed", type=int, default=None,
+                   help="seed of initialisation, batch order and latent draws (overrides the config's `seed`)")
+    p.set_defaults(run=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    """Train TVB, the CVT baseline or a cooperative TVB (--fusion) on an OPV2V-layout dataset."""
+    from coperc.train import load_train_config, train
+
+    device = torch_device(args.device)
+    config = load_train_config(args.config, {"fusion": args.fusion, "init_from": args.init_from, "seed": args.seed})
+    best = train(config, args.data, args.out, resume=args.resume, device=device)
+    iou = best.get("iou_cvt", {})
+    print(f"best validation step {best.get('step')}: IoU " + ", ".join(
+        f"{k} {v:.3f}" for k, v in iou.items() if v is not None) + f"; weights in {Path(args.out) / 'best.pt'}")
+    return 0
