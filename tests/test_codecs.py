@@ -6,7 +6,7 @@ import struct
 import numpy as np
 import pytest
 
-from coperc.comm.budget import DEFAULT_LADDER, bytes_per_frame, choose_representation
+from coperc.comm.budget import DEFAULT_LADDER, EncodingMemo, bytes_per_frame, choose_representation
 from coperc.comm.codecs import (CodecError, CodecSpec, ValueCodec, body_size_bounds, decode, encode,
                                 encode_within, error_bound)
 from coperc.comm.wire import HEADER_SIZE, PayloadKind
@@ -220,6 +220,25 @@ def test_budget_selection_is_monotone(kind, shape):
     assert len(set(ranks)) > 8  # the sweep really crossed dense, sparse and nothing
     unlimited = choose_representation(x, kind, None)
     assert unlimited.codec == CodecSpec(V.FLOAT32) and unlimited.shape == x.shape
+
+
+@pytest.mark.parametrize("kind,shape", [(PayloadKind.CONFIDENCE, (3, 32, 32)),
+                                        (PayloadKind.FEATURES, (16, 16, 16)),
+                                        (PayloadKind.CANDIDATES, (6, 3, 16, 16))])
+def test_a_shared_memo_gives_the_decisions_of_separate_calls(kind, shape):
+    rng = np.random.default_rng(10)
+    x = confidence(rng, shape) if kind != PayloadKind.FEATURES else features(rng, shape)
+    score = confidence(rng, shape[-2:]) if kind == PayloadKind.FEATURES else None
+    budgets = [int(b) for b in np.geomspace(50, 4 * x.nbytes, 25)]
+    memo = EncodingMemo()
+    # budgets in an order that meets both cases: a cached body reused, a cached miss retried larger
+    for budget in [*budgets[::3], None, *budgets[::-2], *budgets]:
+        alone = choose_representation(x, kind, budget, score=score)
+        shared = choose_representation(x, kind, budget, score=score, memo=memo)
+        assert (shared.codec, shared.shape, shared.body, shared.threshold, shared.cells, shared.wire_bytes) == \
+            (alone.codec, alone.shape, alone.body, alone.threshold, alone.cells, alone.wire_bytes), budget
+    with pytest.raises(ValueError, match="one memo serves one array"):
+        choose_representation(x.copy(), kind, None, memo=memo)
 
 
 def test_budget_reduces_candidates_before_going_sparse():

@@ -14,6 +14,10 @@ representation that fits:
 4. otherwise nothing is sent.
 
 Every size is that of the actual encoded body, so the chosen message never exceeds the budget.
+
+One array is often fitted to several budgets (a vehicle sends one message per bandwidth level):
+an `EncodingMemo` shared by those calls encodes each representation once, and gives exactly
+the bodies and decisions the calls would make on their own.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coperc.comm.codecs import CodecSpec, ValueCodec, encode, encode_within
+from coperc.comm.codecs import CodecSpec, ValueCodec, encode_within
 from coperc.comm.wire import HEADER_SIZE, PayloadKind, check_shape
 
 _V = ValueCodec
@@ -75,17 +79,50 @@ class Decision:
         return self.codec is not None
 
 
-def _first_dense(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None
+class EncodingMemo:
+    """The bodies already encoded for one array (with its score and fill), whatever the budget.
+
+    `encode_within` gives the same bytes for every limit a body fits in (a deflate stream is fed
+    in the same chunks and only stopped early when it outgrows the limit), so the memo encodes
+    each representation once, in full, and answers every limit by comparing sizes. Use one memo
+    per array.
+    """
+
+    _NO_LIMIT = 1 << 62   # a limit no body reaches: the bounded path, never stopped early
+
+    def __init__(self) -> None:
+        self._array: np.ndarray | None = None
+        self._bodies: dict[tuple, bytes] = {}
+
+    def bind(self, array: np.ndarray) -> None:
+        """Tie the memo to `array` on first use; a memo met with another array is a bug."""
+        if self._array is None:
+            self._array = array
+        elif self._array is not array:
+            raise ValueError("EncodingMemo: one memo serves one array (and its score and fill)")
+
+    def within(self, x: np.ndarray, spec: CodecSpec, max_bytes: int | None, **kw: float | np.ndarray) -> bytes | None:
+        """`encode_within(x, spec, max_bytes, **kw)`; x is the bound array or a prefix of it (fewer candidates)."""
+        key = (spec, x.shape, kw.get("threshold"), max_bytes is None)
+        body = self._bodies.get(key)
+        if body is None:
+            # no limit at all takes zlib's one-shot path, whose bytes may differ from the stream's
+            body = encode_within(x, spec, None if max_bytes is None else self._NO_LIMIT, **kw)
+            self._bodies[key] = body
+        return body if max_bytes is None or len(body) <= max_bytes else None
+
+
+def _first_dense(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None, memo: EncodingMemo
                  ) -> tuple[CodecSpec, bytes] | None:
     for spec in ladder:
-        body = encode_within(x, spec, body_budget)
+        body = memo.within(x, spec, body_budget)
         if body is not None:
             return spec, body
     return None
 
 
 def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None,
-                 score: np.ndarray, fill: float) -> tuple[CodecSpec, float, int, bytes] | None:
+                 score: np.ndarray, fill: float, memo: EncodingMemo) -> tuple[CodecSpec, float, int, bytes] | None:
     """The sparse codec and threshold sending the most cells within the budget."""
     levels = np.unique(score)[::-1]  # distinct scores, highest first
     flat = score.reshape(-1)
@@ -97,9 +134,9 @@ def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | 
     best = None
     for spec in ladder:
         if body_budget is None:
-            found = levels.size, encode(x, spec, threshold=-math.inf, score=score, fill=fill)
+            found = levels.size, memo.within(x, spec, None, threshold=-math.inf, score=score, fill=fill)
         else:
-            body = encode_within(x, spec, body_budget, threshold=threshold(1), score=score, fill=fill)
+            body = memo.within(x, spec, body_budget, threshold=threshold(1), score=score, fill=fill)
             if body is None:
                 continue
             # Binary search on the number of distinct scores sent; only sizes actually
@@ -107,7 +144,7 @@ def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | 
             lo, hi, found = 1, levels.size, (1, body)
             while lo < hi:
                 mid = (lo + hi + 1) // 2
-                body = encode_within(x, spec, body_budget, threshold=threshold(mid), score=score, fill=fill)
+                body = memo.within(x, spec, body_budget, threshold=threshold(mid), score=score, fill=fill)
                 if body is None:
                     hi = mid - 1
                 else:
@@ -121,15 +158,19 @@ def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | 
 
 def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: int | None,
                           ladder: Sequence[CodecSpec] = DEFAULT_LADDER, *,
-                          score: np.ndarray | None = None, fill: float = 0.0) -> Decision:
+                          score: np.ndarray | None = None, fill: float = 0.0,
+                          memo: EncodingMemo | None = None) -> Decision:
     """Pick the most faithful representation of `array` whose message fits `budget_bytes`.
 
     `ladder` lists codecs most faithful first (dense and sparse may be mixed; see the
     module doc for how they are weighed). `score` is the (H, W) map sparse codecs select cells
     by (default: the max over the other axes of what is sent, of its magnitude for `features`,
     which have no background level); `fill` is what unsent cells
-    decode to. `budget_bytes` None means unlimited: the first dense codec is used.
+    decode to. `budget_bytes` None means unlimited: the first dense codec is used. `memo`: share
+    one between the calls that fit the same array (same score and fill) to several budgets.
     """
+    memo = memo if memo is not None else EncodingMemo()
+    memo.bind(array)
     x = np.ascontiguousarray(array, dtype=np.float32)
     shape = check_shape(PayloadKind(kind), x.shape)
     body_budget = None if budget_bytes is None else budget_bytes - HEADER_SIZE
@@ -147,7 +188,7 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
         return Decision(spec, arr.shape, body, None, cells, HEADER_SIZE + len(body),
                         f"{spec}{note}: {HEADER_SIZE + len(body)} bytes of {of}")
 
-    hit = _first_dense(x, dense, body_budget)
+    hit = _first_dense(x, dense, body_budget, memo)
     if hit is not None:
         return dense_decision(x, hit, "")
     if kind == PayloadKind.CANDIDATES and shape[0] > 1:
@@ -156,7 +197,7 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
         lo, hi, found = 0, shape[0] - 1, None
         while lo < hi:
             mid = (lo + hi + 1) // 2
-            hit = _first_dense(x[:mid], dense, body_budget)
+            hit = _first_dense(x[:mid], dense, body_budget, memo)
             if hit is None:
                 hi = mid - 1
             else:
@@ -167,7 +208,7 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
     if sparse:
         magnitude = np.abs(x) if kind == PayloadKind.FEATURES else x
         sel = score if score is not None else magnitude.reshape(-1, cells).max(axis=0).reshape(shape[-2:])
-        pick = _best_sparse(x, sparse, body_budget, np.asarray(sel, dtype=np.float32), fill)
+        pick = _best_sparse(x, sparse, body_budget, np.asarray(sel, dtype=np.float32), fill, memo)
         if pick is not None:
             spec, t, sent, body = pick
             return Decision(spec, x.shape, body, t, sent, HEADER_SIZE + len(body),

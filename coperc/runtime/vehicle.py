@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from coperc.comm.budget import bytes_per_frame, choose_representation
+from coperc.comm.budget import EncodingMemo, bytes_per_frame, choose_representation
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.keys import OWN_LEVEL
 from coperc.comm.wire import PayloadKind, encode_message
@@ -107,9 +107,11 @@ class VehicleNode:
             sent = [(self.kind, candidates if self.kind == PayloadKind.CANDIDATES else fused)]
             if self.send_features:
                 sent.append((PayloadKind.FEATURES, features))
+            # one memo per array: a representation that several levels try is encoded once
+            memos = [EncodingMemo() for _ in sent]
             for level, budget in self.budgets:
-                for kind, array in sent:
-                    decision = choose_representation(array, kind, budget)
+                for (kind, array), memo in zip(sent, memos):
+                    decision = choose_representation(array, kind, budget, memo=memo)
                     if decision.sent:
                         message = encode_message(kind=kind, codec=decision.codec, shape=decision.shape,
                                                  body=decision.body, **header)
