@@ -64,6 +64,7 @@ def make_results(bandwidth_only=False):
         "pictures": ["pictures/frame_0010.png"],
         "timing": {"render_ms": 30.1, "model_ms": 120.0, "encode_ms": 5.0, "bus_ms": 1.0,
                    "fuse_ms": 8.0, "score_ms": 2.0},
+        "fusion_cost": {"ego": {"ms": 0.5, "calls": 1.0}, "baf": {"ms": 7.5, "calls": 3.25}},
         "wall_clock": {"seconds": 123.4, "frames_per_s": 0.32},
     }
 
@@ -117,6 +118,7 @@ def test_markdown_tables_faults_and_links(tmp_path):
     assert "vehicle 7 lost at frame 12" in md
     assert "p95 2.50 ms" in md and "How to read this" in md and "96-byte header" in md
     assert "(pictures/frame_0010.png)" in md
+    assert "| baf | 7.5 | 3.2 |" in md or "| baf | 7.5 | 3.3 |" in md   # the fuse stage by strategy
     embedded = re.findall(r"!\[[^\]]*\]\(([^)]+)\)", md)
     assert sorted(embedded) == sorted(f"plots/{n}" for n in (
         "iou_vs_bandwidth.png", "iou_vs_latency.png", "iou_vs_loss.png", "bytes_vs_bandwidth.png"))
@@ -152,7 +154,7 @@ def test_sparse_results_do_not_break(tmp_path):
     doc = make_results(bandwidth_only=True)
     doc["settings"] = doc["settings"][-1:]
     doc["results"] = [{**_row("bwinf", "ego", 0), "iou_opv2v": dict.fromkeys(CLASSES), "mean_iou": None}]
-    doc.update(faults=[], pictures=[], timing={}, ego=None, cavs=[], complete=False, frames_done=0)
+    doc.update(faults=[], pictures=[], timing={}, fusion_cost={}, ego=None, cavs=[], complete=False, frames_done=0)
     doc["bus"]["latency_ms"] = {"mean": None, "p50": None, "p95": None}
     paths = write_report(RunResults.from_json(doc), tmp_path)
     md = paths["report.md"].read_text()

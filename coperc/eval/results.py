@@ -103,6 +103,14 @@ class Fault:
 
 
 @dataclass(frozen=True)
+class FusionCost:
+    """What one strategy's fusion cost the ego, per scored frame, every link setting together."""
+
+    ms: float                         # milliseconds of its `fuse` calls
+    calls: float                      # `fuse` calls: settings that delivered it the same inputs share one
+
+
+@dataclass(frozen=True)
 class WallClock:
     """How long the run took."""
 
@@ -135,6 +143,7 @@ class RunResults:
     faults: list[Fault]
     pictures: list[str]               # relative to the run folder
     timing: dict[str, float]          # stage -> ms per frame
+    fusion_cost: dict[str, FusionCost]  # strategy -> its part of the fuse stage
     wall_clock: WallClock
 
     def to_json(self) -> dict[str, Any]:

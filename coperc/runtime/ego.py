@@ -94,6 +94,8 @@ class EgoNode:
         self.scores = {(s.id, f.name): IoUAccumulator(NUM_CLASSES) for s in self.settings for f in strategies}
         self.links = {k: _LinkStats() for k in links}
         self.timing_ms: Counter = Counter()
+        self.fuse_ms: Counter = Counter()      # per strategy: its part of timing_ms["fuse_ms"]
+        self.fuse_calls: Counter = Counter()
 
     @torch.inference_mode()
     def step(self, frame: WorldFrame, ego_cav: int, own_candidates: np.ndarray, own_fused: np.ndarray,
@@ -156,7 +158,10 @@ class EgoNode:
                 # link) fuse it once; a strategy depends on its own payload kind only.
                 signature = (strategy.name, tuple(sorted(used[self._payload_of(strategy)])))
                 if signature not in fused_by_inputs:
+                    started = time.perf_counter()
                     fused_by_inputs[signature] = strategy.fuse(inputs).numpy()
+                    self.fuse_ms[strategy.name] += 1e3 * (time.perf_counter() - started)
+                    self.fuse_calls[strategy.name] += 1
                 out[setting.id][strategy.name] = fused_by_inputs[signature]
             for name, fused in out[setting.id].items():
                 self.scores[(setting.id, name)].add(fused, target)

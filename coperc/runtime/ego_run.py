@@ -18,7 +18,7 @@ from coperc.config import Scenario
 from coperc.eval.evaluate import bev_panel
 from coperc.eval.pictures import save_png
 from coperc.eval.report import write_report
-from coperc.eval.results import BusStats, Fault, LatencyStats, RunResults, WallClock
+from coperc.eval.results import BusStats, Fault, FusionCost, LatencyStats, RunResults, WallClock
 from coperc.models.checkpoint import Checkpoint
 from coperc.runtime import protocol
 from coperc.runtime.ego import EgoNode
@@ -135,6 +135,9 @@ class EgoRun:
             # per vehicle per frame, then the ego's per frame (all its egos in turn together)
             timing={**{k: v / max(inbox.timed_reports, 1) for k, v in inbox.timing.items()},
                     **{k: v / max(done, 1) for k, v in self.node.timing_ms.items()}},
+            fusion_cost={s.name: FusionCost(ms=self.node.fuse_ms[s.name] / max(done, 1),
+                                            calls=self.node.fuse_calls[s.name] / max(done, 1))
+                         for s in self.node.strategies},
             wall_clock=WallClock(seconds=now - self.started,
                                  frames_per_s=done / max(now - (self.first_frame_time or self.started), 1e-9)),
         )

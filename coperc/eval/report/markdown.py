@@ -143,7 +143,13 @@ def _timing_section(results: RunResults) -> list[str]:
     total = given if given is not None else sum(v for _, v in stages)
     body = [[k, f"{v:.1f}", MISSING if total <= 0 else f"{100 * v / total:.0f} %"] for k, v in stages]
     body.append(["**total**", f"{total:.1f}", "100 %" if total > 0 else MISSING])
-    return lines + ["Milliseconds per frame.", ""] + _md_table(["stage", "ms / frame", "share"], body) + [""]
+    lines += ["Milliseconds per frame.", ""] + _md_table(["stage", "ms / frame", "share"], body) + [""]
+    if results.fusion_cost:
+        cost = [[name, f"{c.ms:.1f}", f"{c.calls:.1f}"] for name, c in results.fusion_cost.items()]
+        lines += ["The fuse stage by strategy: its milliseconds per frame, and how many times it fused per "
+                  "frame (link settings that delivered the same inputs share one fusion).", ""]
+        lines += _md_table(["strategy", "fuse ms / frame", "fusions / frame"], cost) + [""]
+    return lines
 
 
 def _link(target: str, out_dir: Path) -> str:
