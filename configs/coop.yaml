@@ -1,9 +1,9 @@
 # Cooperative TVB: one feature fusion (--fusion fcooper | attfuse | v2vnet | disconet) trained on
-# top of the shipped single-agent TVB. The encoder, the prior (the decoder's down path) and the
-# posterior stay as coperc/weights/tvb.pt has them: every vehicle of a run uses that one encoder,
-# so its BEV features are what each cooperative model fuses; training the fusion, the flow, the
-# decoder's up path, the head and BAF on the fused features keeps a trained model to a few
-# hundred kB over tvb.pt (checkpoint.py: extra["base"]).
+# top of the shipped single-agent TVB. The encoder, the prior and the posterior stay as
+# coperc/weights/tvb.pt has them: every vehicle of a run uses that one encoder, so its BEV
+# features are what each cooperative model fuses; training the fusion, the flow, the decoder,
+# the head and BAF on the fused features keeps a trained model to a few hundred kB over tvb.pt
+# (checkpoint.py: extra["base"]).
 #
 #   coperc train --config configs/coop.yaml --fusion attfuse --data data/coop --out runs/coop-attfuse
 kind: tvb

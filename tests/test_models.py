@@ -164,6 +164,7 @@ ABLATIONS = {
     "mean_fusion": {"use_baf": False},
     "latent2": {"latent_dim": 2},
     "visibility": {"use_visibility": True, "kl_warmup_steps": 10, "free_nats": 0.5},
+    "unet_decoder": {"decoder_over_prior": True},   # the paper's decoder (the preset has CVT's)
 }
 
 
@@ -384,3 +385,15 @@ def test_missing_and_foreign_checkpoint_files(tmp_path):
     with pytest.raises(CheckpointError, match="not a coperc checkpoint"):
         load(other)
     assert isinstance(PRESETS["tvb"], ModelConfig)
+
+
+def test_the_plain_decoder_reads_the_bev_features_not_the_prior_net():
+    model = build_model("tvb", dataclasses.replace(SMALL, decoder_over_prior=False)).eval()
+    assert model.decoder.blocks[0].conv[0].in_channels == SMALL.embed_dim
+    batch = make_batch(targets=False)
+    with torch.no_grad():
+        x = model.encoder(batch["images"], batch["intrinsics"], batch["cam_to_ego"])
+        out = model.decode(x, {}, samples=2, generator=torch.Generator().manual_seed(0))
+        _, mu, log_sigma = model.prior(x)
+        z = gaussian_sample(mu, log_sigma, 2, torch.Generator().manual_seed(0))
+        assert torch.allclose(out["candidates"], model.head(model.decoder(x), z), atol=1e-6)

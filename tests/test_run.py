@@ -37,7 +37,7 @@ from coperc.sim.state import StateError, decode_frame, encode_frame
 from coperc.sim.world import World
 
 ROOT = Path(__file__).resolve().parents[1]
-WALL_CLOCK_FIELDS = ("wall_clock", "timing")
+WALL_CLOCK_FIELDS = ("wall_clock", "timing", "fusion_cost")
 
 
 def tiny_scenario(tmp_path: Path, cavs: int) -> Path:

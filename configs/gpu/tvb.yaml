@@ -5,7 +5,8 @@ kind: tvb
 preset: tvb
 model:
   kl_warmup_steps: 300
-steps: 3000
+encoder_from: coperc/weights/cvt.pt
+steps: 2000
 batch_size: 16
 lr: 0.004
 warmup_steps: 100

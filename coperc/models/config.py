@@ -58,6 +58,10 @@ class ModelConfig:
 
     # --- decoder: bilinear x2 up-blocks from the query resolution to the BEV grid ---------
     decoder_channels: tuple[int, ...] = (32, 16)  # one entry per x2 step: log2(query_stride) entries
+    decoder_over_prior: bool = True  # TVB: True, the paper's U-Net, climbing from the prior net's coarsest
+                                   # block with its finer blocks as skips, then decoder_channels; False,
+                                   # decoder_channels straight from x, as the CVT baseline's decoder
+                                   # (the prior net then only gives the latent). An ablation.
 
     # --- CFLOW: prior p(z|x), posterior q(z|x,c), planar flow, latent-injection head -------
     latent_channels: tuple[int, ...] = (32, 48, 64, 64)  # m = len(...) residual blocks per latent net
@@ -168,11 +172,12 @@ class ModelConfig:
 
 
 # Named configurations. "tvb"/"cvt" are the CPU defaults, with the geometric prior: the backbone's
-# strides 4, 8 and 16 merged at stride 4, one projected cross-view layer. The OPV2V ones follow the
+# strides 4, 8 and 16 merged at stride 4, one projected cross-view layer; "tvb" decodes x with
+# CVT's decoder (with the paper's U-Net over the prior net its vehicles did not learn). The OPV2V ones follow the
 # paper (ResNet-34 layout, 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT).
 GEOMETRIC: dict[str, Any] = {"geometric_prior": True, "neck_strides": (4, 8, 16), "attend_strides": (4,)}
 PRESETS: dict[str, ModelConfig] = {
-    "tvb": ModelConfig(**GEOMETRIC),
+    "tvb": ModelConfig(**GEOMETRIC, decoder_over_prior=False),
     "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16), **GEOMETRIC),
     # the paper's plain recipe: CVT's dense attention, the camera geometry learned from data
     "tvb-dense": ModelConfig(),

@@ -57,7 +57,8 @@ class TVB(nn.Module):
         dim, chans = cfg.embed_dim, cfg.latent_channels
         # the posterior sees c = target - 0.5 folded losslessly onto the query grid (pixel_unshuffle)
         posterior_in = dim + NUM_CLASSES * cfg.query_stride ** 2
-        decoder = BevDecoder(chans[-1], chans[-2::-1], chans[-2::-1] + cfg.decoder_channels)
+        decoder = (BevDecoder(chans[-1], chans[-2::-1], chans[-2::-1] + cfg.decoder_channels) if cfg.decoder_over_prior
+                   else BevDecoder(dim, (), cfg.decoder_channels))
         return cls(cfg,
                    CrossViewEncoder.from_config(cfg),
                    LatentEncoder(dim, chans, cfg.latent_dim),
@@ -96,7 +97,8 @@ class TVB(nn.Module):
         cfg = self.config
         n = samples or (cfg.train_samples if self.training else cfg.samples)
         prior_features, mu_p, log_sigma_p = self.prior(x)
-        features = self.decoder(prior_features[-1], prior_features[-2::-1])
+        features = (self.decoder(prior_features[-1], prior_features[-2::-1]) if cfg.decoder_over_prior
+                    else self.decoder(x))
         candidates = self.head(features, gaussian_sample(mu_p, log_sigma_p, n, generator))
         probs = torch.sigmoid(candidates)
         fused = self.fusion(probs)
