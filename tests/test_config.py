@@ -10,7 +10,7 @@ from coperc.cli import main
 from coperc.config import ScenarioError, load_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
-SCENARIOS = sorted((ROOT / "scenarios").glob("*.yaml"))
+SCENARIOS = sorted((ROOT / "scenarios").rglob("*.yaml"))   # scaling/ included
 
 
 @pytest.mark.parametrize("path", SCENARIOS, ids=lambda p: p.stem)
@@ -18,6 +18,24 @@ def test_shipped_scenarios_validate(path):
     scn = load_scenario(path)
     assert scn.source == path
     assert scn.cavs.count >= 1 and scn.bev.cells > 0
+
+
+@pytest.mark.parametrize("cavs", [2, 4, 6, 8])
+def test_the_cav_scaling_scenarios_differ_from_the_default_only_in_their_cavs(cavs):
+    import dataclasses
+
+    from coperc.sim.world import World
+
+    default = load_scenario(ROOT / "scenarios" / "intersection.yaml")
+    scaled = load_scenario(ROOT / "scenarios" / "scaling" / f"intersection-cavs{cavs}.yaml")
+    assert scaled.cavs.count == cavs
+    assert dataclasses.replace(scaled, name=default.name, source=default.source, env=default.env,
+                               cavs=default.cavs) == default
+    world = World(scaled)
+    try:
+        assert all(len(frame.cav_ids) == cavs for frame in world.frames(3))   # traffic has them all
+    finally:
+        world.close()
 
 
 def test_defaults_fill_missing_sections(tmp_path):
