@@ -202,13 +202,20 @@ def _rank(d, ladder):
     return (1, -d.cells)
 
 
-@pytest.mark.parametrize("kind,shape", [(PayloadKind.CONFIDENCE, (3, 32, 32)),
-                                        (PayloadKind.FEATURES, (16, 16, 16)),
-                                        (PayloadKind.CANDIDATES, (6, 3, 16, 16))])
-def test_budget_selection_is_monotone(kind, shape):
-    rng = np.random.default_rng(8)
+PAYLOADS = [(PayloadKind.CONFIDENCE, (3, 32, 32)), (PayloadKind.FEATURES, (16, 16, 16)),
+            (PayloadKind.CANDIDATES, (6, 3, 16, 16))]
+
+
+def _payload(kind: PayloadKind, shape: tuple[int, ...], seed: int) -> tuple[np.ndarray, np.ndarray | None]:
+    """A payload of `kind` and, for features, the confidence map sparse codecs select cells by."""
+    rng = np.random.default_rng(seed)
     x = confidence(rng, shape) if kind != PayloadKind.FEATURES else features(rng, shape)
-    score = confidence(rng, shape[-2:]) if kind == PayloadKind.FEATURES else None
+    return x, (confidence(rng, shape[-2:]) if kind == PayloadKind.FEATURES else None)
+
+
+@pytest.mark.parametrize("kind,shape", PAYLOADS)
+def test_budget_selection_is_monotone(kind, shape):
+    x, score = _payload(kind, shape, seed=8)
     ladder = list(DEFAULT_LADDER)
     ranks = []
     for budget in np.unique(np.geomspace(50, 4 * x.nbytes, 60).astype(int)):
@@ -222,16 +229,12 @@ def test_budget_selection_is_monotone(kind, shape):
     assert unlimited.codec == CodecSpec(V.FLOAT32) and unlimited.shape == x.shape
 
 
-@pytest.mark.parametrize("kind,shape", [(PayloadKind.CONFIDENCE, (3, 32, 32)),
-                                        (PayloadKind.FEATURES, (16, 16, 16)),
-                                        (PayloadKind.CANDIDATES, (6, 3, 16, 16))])
+@pytest.mark.parametrize("kind,shape", PAYLOADS)
 def test_a_shared_memo_gives_the_decisions_of_separate_calls(kind, shape):
-    rng = np.random.default_rng(10)
-    x = confidence(rng, shape) if kind != PayloadKind.FEATURES else features(rng, shape)
-    score = confidence(rng, shape[-2:]) if kind == PayloadKind.FEATURES else None
+    x, score = _payload(kind, shape, seed=10)
     budgets = [int(b) for b in np.geomspace(50, 4 * x.nbytes, 25)]
     memo = EncodingMemo()
-    # budgets in an order that meets both cases: a cached body reused, a cached miss retried larger
+    # budgets up, down and up again, unlimited among them: cached bodies answer smaller and larger limits
     for budget in [*budgets[::3], None, *budgets[::-2], *budgets]:
         alone = choose_representation(x, kind, budget, score=score)
         shared = choose_representation(x, kind, budget, score=score, memo=memo)

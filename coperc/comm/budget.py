@@ -28,7 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coperc.comm.codecs import CodecSpec, ValueCodec, encode_within
+from coperc.comm.codecs import CodecSpec, ValueCodec, body_size_bounds, encode_within
 from coperc.comm.wire import HEADER_SIZE, PayloadKind, check_shape
 
 _V = ValueCodec
@@ -103,6 +103,9 @@ class EncodingMemo:
 
     def within(self, x: np.ndarray, spec: CodecSpec, max_bytes: int | None, **kw: float | np.ndarray) -> bytes | None:
         """`encode_within(x, spec, max_bytes, **kw)`; x is the bound array or a prefix of it (fewer candidates)."""
+        if max_bytes is not None and not spec.deflate and not spec.sparse \
+                and body_size_bounds(spec, x.shape)[0] > max_bytes:
+            return None   # a dense size is known exactly: no need to encode what cannot fit
         key = (spec, x.shape, kw.get("threshold"), max_bytes is None)
         body = self._bodies.get(key)
         if body is None:
