@@ -316,8 +316,16 @@ def _missing_key(folder: Path) -> Path:
     return path
 
 
+def _bad_weather(folder: Path) -> Path:
+    path = folder / "000005.yaml"
+    doc = yaml.safe_load(path.read_text())
+    doc["appearance"] = {"lighting": "day", "rain": "heavy"}
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
 BREAKERS = [_missing_camera, _truncated_camera, _garbage_label, _wrong_size_label,
-            _malformed_yaml, _missing_key]
+            _malformed_yaml, _missing_key, _bad_weather]
 
 
 @pytest.mark.parametrize("breaker", BREAKERS, ids=lambda f: f.__name__.strip("_"))

@@ -5,7 +5,9 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 import torch
+import yaml
 
 from coperc.cli import main
 from coperc.config import load_scenario
@@ -48,3 +50,27 @@ def test_show_command_writes_a_picture(tmp_path):
     assert main(["show", str(SCENARIO), "--frame", "3", "--out", str(out)]) == 0
     picture = cv2.imread(str(out))
     assert picture is not None and picture.shape[0] >= 4 * 96 and picture.shape[1] > picture.shape[0]
+
+
+def test_dataset_writes_episodes_of_consecutive_seeds_with_their_weather(tmp_path):
+    assert main(["dataset", str(SCENARIO), "--frames", "1", "--episodes", "2", "--seed", "7",
+                 "--rain-probability", "1", "--out", str(tmp_path)]) == 0
+    for seed in (7, 8):
+        docs = [yaml.safe_load(p.read_text()) for p in (tmp_path / "train" / f"intersection_seed{seed}").glob("*/*.yaml")
+                if p.name != "data_protocol.yaml"]
+        assert len(docs) == 4
+        world = World(dataclasses.replace(load_scenario(SCENARIO), seed=seed,
+                                          appearance=dataclasses.replace(load_scenario(SCENARIO).appearance,
+                                                                         rain_probability=1.0)))
+        frame = world.step()
+        world.close()
+        assert frame.appearance.rain >= 0.4
+        assert all(doc["appearance"] == {"lighting": frame.appearance.lighting, "rain": frame.appearance.rain}
+                   for doc in docs)
+    assert sorted(p.name for p in (tmp_path / "train").iterdir()) == ["intersection_seed7", "intersection_seed8"]
+
+
+def test_dataset_refuses_a_rain_probability_outside_0_to_1(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["dataset", str(SCENARIO), "--rain-probability", "1.5", "--out", str(tmp_path)])
+    assert "--rain-probability: expected a number from 0 to 1, got 1.5" in capsys.readouterr().err

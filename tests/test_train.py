@@ -45,6 +45,10 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tiny_model, tmp_pa
     figures = json.loads(report.read_text())["models"][str(out / "best.pt")]
     assert set(figures["iou_opv2v"]) == {"vehicle", "drivable", "lane", "vehicle_visible"} and 0.0 <= figures["ece"] <= 1.0
     assert "ged2" in figures
+    # The test split is one episode, so its one weather's figures are the split's.
+    (weather, part), = figures["by_weather"].items()
+    assert weather.split(", ")[0] in ("day", "dusk", "night") and weather.split(", ")[1] in ("dry", "rain")
+    assert part["frames"] == figures["frames"] and part["iou_opv2v"] == pytest.approx(figures["iou_opv2v"], nan_ok=True)
     assert len(list(pictures.glob("*.png"))) == 1
 
     # The BAF-versus-mean ablation at inference: same weights, candidates averaged.

@@ -27,6 +27,17 @@ def non_negative(text: str) -> int:
     return value
 
 
+def probability(text: str) -> float:
+    """argparse type: a number from 0 to 1."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 1, got {text}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number from 0 to 1, got {text}")
+    return value
+
+
 def torch_device(name: str) -> str:
     """The --device a command runs on: "cpu", or "cuda" where torch has a CUDA device."""
     import torch

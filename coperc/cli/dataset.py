@@ -6,8 +6,10 @@ import argparse
 import sys
 from pathlib import Path
 
-from coperc.cli.common import non_negative, positive
-from coperc.data.splits import SPLIT_SEED_OFFSET
+from coperc.cli.common import UserError, non_negative, positive, probability
+from coperc.data.splits import SPLIT_SEED_OFFSET, split_seed
+
+MAX_EPISODES = 1000   # the splits' default seeds are 1000 apart
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -28,6 +30,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         "each other or with `coperc run`, which simulates the scenario's own seed)")
     p.add_argument("--stride", type=positive, default=1,
                    help="keep every STRIDE-th simulated frame (default 1)")
+    p.add_argument("--episodes", type=positive, default=1,
+                   help=f"write EPISODES short episodes of FRAMES frames each, of seeds SEED, SEED+1, ...: "
+                        f"many short episodes cover more traffic, lighting and rain than one long one "
+                        f"(default 1, at most {MAX_EPISODES}, so that the splits' seeds never meet)")
+    p.add_argument("--rain-probability", type=probability, default=None, metavar="P",
+                   help="override the scenario's appearance.rain_probability, the chance that an episode "
+                        "rains (for training data that sees rain more often than the scenario draws it)")
     p.add_argument("--aux-labels", action="store_true",
                    help="also write each camera's per-pixel depth (<ts>_depth<i>.png, uint16 mm) and class "
                         "(<ts>_labels<i>.png: 0 other, 1 road, 2 lane, 3 vehicle, 4 building), for image-space "
@@ -46,14 +55,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def cmd_dataset(args: argparse.Namespace) -> int:
     """Simulate a scenario and write OPV2V camera-track folders, each with one fixed set of CAVs."""
+    import dataclasses
+
     from coperc.config import load_scenario
     from coperc.data.record import record_split
 
-    recorded = record_split(load_scenario(args.scenario), args.out, args.split, args.frames, stride=args.stride,
-                            seed=args.seed, aux_labels=args.aux_labels,
-                            warn=lambda message: print(f"coperc: warning: {message}", file=sys.stderr))
-    print(f"wrote {args.frames} frames to {len(recorded.folders)} scenario folder(s) of one fixed set of CAVs "
-          f"each: {Path(args.out) / args.split / recorded.base}" + ("_part*" if len(recorded.folders) > 1 else ""))
+    if args.episodes > MAX_EPISODES:
+        raise UserError(f"--episodes: at most {MAX_EPISODES}, got {args.episodes}")
+    scenario = load_scenario(args.scenario)
+    if args.rain_probability is not None:
+        scenario = dataclasses.replace(scenario, appearance=dataclasses.replace(
+            scenario.appearance, rain_probability=args.rain_probability))
+    first = split_seed(scenario.seed, args.split) if args.seed is None else args.seed
+    for seed in range(first, first + args.episodes):
+        recorded = record_split(scenario, args.out, args.split, args.frames, stride=args.stride,
+                                seed=seed, aux_labels=args.aux_labels,
+                                warn=lambda message: print(f"coperc: warning: {message}", file=sys.stderr))
+        print(f"wrote {args.frames} frames to {len(recorded.folders)} scenario folder(s) of one fixed set of "
+              f"CAVs each: {Path(args.out) / args.split / recorded.base}"
+              + ("_part*" if len(recorded.folders) > 1 else ""))
     return 0
 
 

@@ -63,6 +63,9 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"{k} {v:.3f}" for k, v in figures["iou_cvt"].items() if v is not None)
               + "; per-frame " + ", ".join(f"{k} {v:.3f}" for k, v in figures["iou_opv2v"].items() if v is not None)
               + f"; ECE {figures['ece']:.4f}" + (f"; GED2 {figures['ged2']:.3f}" if "ged2" in figures else ""))
+        for weather, part in figures.get("by_weather", {}).items():
+            print(f"  {weather} ({part['frames']} frames): per-frame " + ", ".join(
+                f"{k} {v:.3f}" for k, v in part["iou_opv2v"].items() if v is not None) + f"; ECE {part['ece']:.4f}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(report, indent=2) + "\n")

@@ -77,6 +77,8 @@ def opv2v_annotation(obs: CavObservation, frame: WorldFrame, comm_range_m: float
     doc["vehicles"] = vehicles
     doc["bev_grid"] = {"cells": [int(obs.grid.height), int(obs.grid.width)],
                        "resolution": float(obs.grid.resolution)}
+    # Not OPV2V's: the episode's lighting and rain, so that scores can be split by weather.
+    doc["appearance"] = {"lighting": frame.appearance.lighting, "rain": float(frame.appearance.rain)}
     return doc
 
 
@@ -111,6 +113,7 @@ class Opv2vAnnotation:
     grid: BevGrid
     vehicles: dict[int, VehicleBox]
     bev_to_vehicle: np.ndarray = field(default_factory=lambda: np.eye(4))
+    weather: str | None = None   # "day, dry", "night, rain", ... where the file says (`weather_label`)
 
     @property
     def bev_pose(self) -> np.ndarray:
@@ -176,6 +179,21 @@ def _vehicles(doc: dict, path: Path) -> dict[int, VehicleBox]:
     return out
 
 
+def weather_label(lighting: str, rain: float) -> str:
+    """How scores are split by weather: the lighting, and whether it rains ("dusk, rain")."""
+    return f"{lighting}, {'rain' if rain > 0 else 'dry'}"
+
+
+def _weather(doc: dict, path: Path) -> str | None:
+    if "appearance" not in doc:   # real OPV2V's files and datasets written before coperc recorded it
+        return None
+    lighting = _lookup(doc, "appearance.lighting", path)
+    if not isinstance(lighting, str):
+        raise file_error(path, f"'appearance.lighting': expected a name, got {lighting!r}")
+    rain = float(_numbers(_lookup(doc, "appearance.rain", path), "appearance.rain", (), path))
+    return weather_label(lighting, rain)
+
+
 def read_annotation(path: str | Path) -> Opv2vAnnotation:
     """Parse one OPV2V yaml (coperc-written or real) into coperc's frames; DatasetError if bad."""
     path = Path(path)
@@ -217,7 +235,7 @@ def read_annotation(path: str | Path) -> Opv2vAnnotation:
     return Opv2vAnnotation(
         path=path, pose=pose, speed=mps_from_kmh(float(speed)), intrinsics=np.stack(intrinsics),
         cam_to_vehicle=np.stack(cam_to_vehicle), lidar_to_vehicle=world_to_vehicle @ pose_from_carla(lidar),
-        grid=grid, vehicles=_vehicles(doc, path), bev_to_vehicle=bev_to_vehicle)
+        grid=grid, vehicles=_vehicles(doc, path), bev_to_vehicle=bev_to_vehicle, weather=_weather(doc, path))
 
 
 def vehicles_in_ego_frame(annotation: Opv2vAnnotation) -> dict[int, tuple[float, float, float]]:

@@ -33,6 +33,7 @@ class SplitInMemory:
     skipped: dict[str, str]
     depth: torch.Tensor | None = None          # (S, Ncam, H, W) uint16 millimetres (--aux-labels data)
     pixel_labels: torch.Tensor | None = None   # (S, Ncam, H, W) uint8
+    weather: list[str | None] | None = None     # per sample, where the files say (annotation.weather_label)
 
     @classmethod
     def load(cls, root: str | Path, split: str, limit: int | None = None) -> SplitInMemory:
@@ -43,7 +44,7 @@ class SplitInMemory:
         # twice the memory, and with the allocator keeping freed blocks (coperc.allocator) the
         # decoded float images of every sample fragment the heap to about 1 MB a sample more.
         columns: dict[str, torch.Tensor] = {}
-        names = []
+        names, weather = [], []
         for index in progress(range(len(keys)), len(keys), f"loading {split}", unit="samples"):
             sample = data[index]
             row = {"images": (sample["images"] * 255.0).round_().to(torch.uint8),
@@ -62,8 +63,9 @@ class SplitInMemory:
             for key, value in row.items():
                 columns[key][slot] = value
             names.append(f"{sample['scenario']}/{sample['cav_id']}/{sample['timestamp']:06d}")
+            weather.append(sample["weather"])
         stacked = {k: v[:len(names)] for k, v in columns.items()}
-        return cls(names=names, skipped=dict(data.skipped), **stacked)
+        return cls(names=names, skipped=dict(data.skipped), weather=weather, **stacked)
 
     def __len__(self) -> int:
         return len(self.names)

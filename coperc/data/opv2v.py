@@ -178,6 +178,7 @@ class Opv2vDataset(Dataset):
             "scenario": key.scenario,
             "cav_id": key.cav_id,
             "timestamp": int(key.timestamp),
+            "weather": ann.weather,
         }
 
     def _aux_labels(self, key: SampleKey, cameras: int, size: tuple[int, int] | None) -> dict[str, torch.Tensor]:

@@ -107,10 +107,15 @@ def predict(model: torch.nn.Module, batch: dict[str, torch.Tensor], samples: int
 def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, samples: int | None = None,
              batch_size: int = 8, seed: int = 0, device: str = "cpu", diversity: bool = True,
              label_text: str = "eval") -> dict[str, object]:
-    """Every figure of `model` on `split` (eval mode; the model is left in eval mode)."""
+    """Every figure of `model` on `split` (eval mode; the model is left in eval mode).
+
+    Where the split's files record the weather, "by_weather" holds the same figures for each
+    weather ("night, rain", ...) alone."""
     model.eval()
     generator = torch.Generator(device=device).manual_seed(seed)
     scores = Scores()
+    weather = getattr(split, "weather", None) or [None] * len(split)
+    by_weather = {label: Scores() for label in sorted({w for w in weather if w is not None})}
     starts = range(0, len(split), batch_size)
     for start in progress(starts, len(starts), label_text, unit="batches"):
         index = torch.arange(start, min(start + batch_size, len(split)))
@@ -119,9 +124,15 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
         target, visibility = batch["bev"].cpu().numpy(), batch["visibility"].cpu().numpy()
         fused, cands = pred["fused"].cpu().numpy(), pred["candidates"].cpu().numpy()
         spread = pred["uncertainty"].cpu().numpy()    # the model's own spread(): not computed twice
-        for b in range(len(index)):
-            scores.add(fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
-    return scores.summary()
+        for b, sample in enumerate(index.tolist()):
+            frame = (fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
+            scores.add(*frame)
+            if weather[sample] is not None:
+                by_weather[weather[sample]].add(*frame)
+    summary = scores.summary()
+    if by_weather:
+        summary["by_weather"] = {label: part.summary() for label, part in by_weather.items()}
+    return summary
 
 
 def _heat(values: np.ndarray, top: float) -> np.ndarray:
