@@ -97,4 +97,8 @@ def test_cli_errors_are_clear(tiny_data, models, tmp_path, capsys):
     save(tmp_path / "stranger.pt", stranger, stranger.config)
     assert main(["bench", "coop", "--data", str(tiny_data), "--tvb", str(tvb), "--cvt", "none",
                  "--coop", f"attfuse={tmp_path / 'stranger.pt'}"]) == 2
-    assert "trained on another encoder's features" in capsys.readouterr().err
+    assert f"'attfuse' was trained on the features of another encoder than --tvb {tvb}'s" in capsys.readouterr().err
+    assert main(["bench", "coop", "--data", str(tiny_data), "--tvb", str(tvb), "--cvt", "none",
+                 "--coop", f"attfuse={coop}"]) == 2
+    assert f"{coop}: fusion 'attfuse' needs a coop_tvb checkpoint with that fusion, this one holds coop_tvb (fcooper)" \
+        in capsys.readouterr().err

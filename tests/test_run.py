@@ -28,7 +28,7 @@ from coperc.comm.bus_config import BusConfig, free_port
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import PayloadKind, encode_message
 from coperc.config import FEATURE_LEVEL, load_scenario
-from coperc.models.checkpoint import build_model, load, save
+from coperc.models.checkpoint import CheckpointError, build_model, load, save
 from coperc.models.coop import CooperativeTVB
 from coperc.models.config import PRESETS
 from coperc.runtime.run import RESOLVED_SCENARIO, RunError, run, write_resolved_scenario
@@ -244,7 +244,8 @@ def test_bad_checkpoint_is_reported_before_any_process_starts(tmp_path):
     other = dataclasses.replace(scn, fusion=dataclasses.replace(scn.fusion, strategies=("ego", "attfuse")),
                                 model=dataclasses.replace(scn.model, coop=dataclasses.replace(scn.model.coop,
                                                                                                attfuse=stranger)))
-    with pytest.raises(RunError, match="stranger.pt: strategy 'attfuse' was trained on the features of another"):
+    with pytest.raises(CheckpointError, match="stranger.pt: 'attfuse' was trained on the features of another "
+                                              "encoder than the vehicles' TVB's"):
         run(other, str(scenario), tmp_path / "never", frames=2)
     assert not (tmp_path / "never").exists()
 

@@ -19,8 +19,8 @@ from coperc.eval.coop_bench import BenchModels
 from coperc.eval.evaluate import bev_panel, predict
 from coperc.eval.pictures import save_png
 from coperc.models.baf import CandidateMean
-from coperc.models.checkpoint import Checkpoint, load, shipped_coop_checkpoint
-from coperc.models.coop import CooperativeTVB, shares_encoder
+from coperc.models.checkpoint import Checkpoint, load, load_cooperative, shipped_coop_checkpoint
+from coperc.models.coop import CooperativeTVB
 from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS
 from coperc.models.tvb import TVB
 
@@ -85,18 +85,10 @@ def load_bench_models(tvb_path: str | Path, cvt_path: str | Path | None,
     `name:tag`) and whose encoder is the TVB's; its label is the path."""
     tvb = load(tvb_path)
     cvt = None if cvt_path is None else load(cvt_path)
-    rows: dict[str, list[tuple[str, CooperativeTVB]]] = {}
-    for row, path in coop:
-        loaded = load(path)
-        if not isinstance(loaded.model, CooperativeTVB) or loaded.model.fusion_name != row.partition(":")[0]:
-            raise ScoringError(f"--coop {row}={path}: holds a {loaded.kind} model" + (
-                f" with {loaded.model.fusion_name}" if isinstance(loaded.model, CooperativeTVB) else ""))
-        rows.setdefault(row, []).append((str(path), loaded.model))
     if tvb.kind != "tvb" or (cvt is not None and cvt.kind != "cvt"):
         raise ScoringError(f"--tvb must hold a tvb model (got {tvb.kind}) and --cvt a cvt model")
-    for row, entries in rows.items():
-        for path, model in entries:
-            if not shares_encoder(model, tvb.model):
-                raise ScoringError(f"--coop {row}={path}: trained on another encoder's features than "
-                                   f"--tvb {tvb_path}'s")
+    rows: dict[str, list[tuple[str, CooperativeTVB]]] = {}
+    for row, path in coop:
+        model = load_cooperative(path, row.partition(":")[0], tvb.model, f"--tvb {tvb_path}")
+        rows.setdefault(row, []).append((str(path), model))
     return BenchModels(tvb.model, None if cvt is None else cvt.model, rows)

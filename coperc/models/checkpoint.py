@@ -31,7 +31,7 @@ from torch import nn
 
 from coperc.errors import CopercError
 from coperc.models.config import ModelConfig
-from coperc.models.coop import CooperativeTVB
+from coperc.models.coop import CooperativeTVB, shares_encoder
 from coperc.models.cvt import CVT
 from coperc.models.tvb import TVB
 
@@ -179,6 +179,22 @@ def load(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoi
     _check_fit(path, model, data["state_dict"], frozen)
     model.load_state_dict(data["state_dict"], strict=not frozen)
     return Checkpoint(model.eval(), config, data["kind"], extra)
+
+
+def load_cooperative(path: str | Path, fusion: str, base: TVB, base_name: str) -> CooperativeTVB:
+    """The cooperative TVB of checkpoint `path`, checked to hold the feature fusion `fusion` and to
+    decode the BEV features of `base`'s encoder (`base_name` says which TVB that is in errors)."""
+    loaded = load(path)
+    model = loaded.model
+    if not isinstance(model, CooperativeTVB) or model.fusion_name != fusion:
+        held = f"{loaded.kind} ({model.fusion_name})" if isinstance(model, CooperativeTVB) else loaded.kind
+        raise CheckpointError(f"{path}: fusion {fusion!r} needs a coop_tvb checkpoint with that fusion, "
+                              f"this one holds {held}")
+    if not shares_encoder(model, base):
+        raise CheckpointError(f"{path}: {fusion!r} was trained on the features of another encoder than "
+                              f"{base_name}'s; train it over that TVB (coperc train --config configs/coop.yaml "
+                              f"--fusion {fusion} --init-from TVB.pt)")
+    return model
 
 
 def _load_frozen_parts(path: Path, model: nn.Module, base: Any, map_location: str | torch.device) -> None:

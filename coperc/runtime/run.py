@@ -33,8 +33,7 @@ from coperc.errors import CopercError
 from coperc.files import write_text_atomic
 from coperc.fusion import FeatureLevelFusion, FusionStrategy, build_strategies
 from coperc.models.baf import BevAttentionFusion
-from coperc.models.checkpoint import WEIGHTS_DIR, load, shipped_coop_checkpoint
-from coperc.models.coop import CooperativeTVB, shares_encoder
+from coperc.models.checkpoint import WEIGHTS_DIR, load, load_cooperative, shipped_coop_checkpoint
 from coperc.models.tvb import TVB
 from coperc.runtime import protocol
 
@@ -71,7 +70,7 @@ def coop_checkpoints_of(scenario: Scenario) -> dict[str, Path]:
 def build_run_strategies(scenario: Scenario, tvb: TVB) -> list[FusionStrategy]:
     """The scenario's strategies, in its order: map-level ones on `tvb` (the vehicles' model, whose
     BAF fuses across vehicles) and feature-level ones from their cooperative checkpoints, each
-    checked to decode the features of `tvb`'s encoder (RunError, or CheckpointError naming the file)."""
+    checked to decode the features of `tvb`'s encoder (CheckpointError naming the file)."""
     names = scenario.fusion.strategies
     coop = coop_checkpoints_of(scenario)
     maps = iter(build_strategies([n for n in names if n not in coop], tvb.fusion))
@@ -80,17 +79,7 @@ def build_run_strategies(scenario: Scenario, tvb: TVB) -> list[FusionStrategy]:
         if name not in coop:
             out.append(next(maps))
             continue
-        path = coop[name]
-        loaded = load(path)
-        model = loaded.model
-        if not isinstance(model, CooperativeTVB) or model.fusion_name != name:
-            held = f"{loaded.kind} ({model.fusion_name})" if isinstance(model, CooperativeTVB) else loaded.kind
-            raise RunError(f"{path}: strategy {name!r} needs a coop_tvb checkpoint with fusion {name!r}, "
-                           f"this one holds {held}")
-        if not shares_encoder(model, tvb):
-            raise RunError(f"{path}: strategy {name!r} was trained on the features of another encoder than the "
-                           f"vehicles' TVB; train it over that checkpoint (coperc train --init-from ... "
-                           f"--config configs/coop.yaml) or set model.checkpoint to its base")
+        model = load_cooperative(coop[name], name, tvb, "the vehicles' TVB")
         out.append(FeatureLevelFusion(model, scenario.fusion.feature_samples, name))
     return out
 
