@@ -11,7 +11,7 @@ batch_size: 16
 lr: 0.004
 warmup_steps: 100
 val_every: 500
-val_limit: 240
+val_limit: 0
 val_samples: 4
 seed: 0
 threads: 8
