@@ -275,6 +275,22 @@ def test_group_every_ego_nearest_peers_first_and_batching(written):
     assert batch["present"].shape == (2, 5)
 
 
+def test_recent_samples_are_read_once_and_give_the_same_groups(written, monkeypatch):
+    root, _, _ = written
+    plain, kept = Opv2vDataset(root, SPLIT, comm_range_m=200.0), Opv2vDataset(root, SPLIT, comm_range_m=200.0,
+                                                                              recent_samples=4)
+    reads = []
+    read = Opv2vDataset._read
+    monkeypatch.setattr(Opv2vDataset, "_read", lambda self, key, ann: reads.append(key) or read(self, key, ann))
+    for a, b in zip(Opv2vGroupDataset(plain, egos="all"), Opv2vGroupDataset(kept, egos="all")):
+        assert all(torch.equal(a[k], b[k]) for k in ("images", "bev", "agent_to_ego", "present", "cav_id"))
+    reads.clear()
+    list(Opv2vGroupDataset(kept, egos="all"))
+    assert reads == []   # every sample of the three groups is still among the 4 kept
+    list(Opv2vGroupDataset(plain, egos="all"))
+    assert len(reads) == 9 and len(set(reads)) == 3   # each of 3 samples read in each of 3 groups
+
+
 # --- bad files ------------------------------------------------------------------------------------
 
 def _missing_camera(folder: Path) -> Path:

@@ -57,7 +57,10 @@ class GroupsInMemory:
         (`Opv2vDataset.group`). A group whose ego is bad is left out; a bad peer is left out of
         its group.
         """
-        data = Opv2vDataset(root, split, on_error="skip", max_agents=max_agents, comm_range_m=comm_range_m)
+        # Every CAV of a timestamp takes its turn as ego with the same peers, so the groups of a
+        # timestamp share their samples: the last few are kept rather than read again.
+        data = Opv2vDataset(root, split, on_error="skip", max_agents=max_agents, comm_range_m=comm_range_m,
+                            recent_samples=4 * max_agents)
         ego_keys = Opv2vGroupDataset(data, egos=egos).egos
         ego_keys = ego_keys[:limit] if limit else ego_keys
         pool: dict[str, int] = {}

@@ -13,6 +13,7 @@ import math
 import os
 import re
 import warnings
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any, Callable, Literal
 
@@ -98,10 +99,13 @@ class Opv2vDataset(Dataset):
     each worker keeps its own `skipped`.
     max_agents, comm_range_m: used by `group` (ego included in max_agents).
     image_size: (height, width) to resize camera images to, or None to keep them.
+    recent_samples: keep the last that many samples read in memory and hand them out again (the
+    same dict: callers must not change it). A reader of every CAV's group at a timestamp meets
+    each sample once per ego; this reads it once.
     """
 
     def __init__(self, root: str | Path, split: str, *, on_error: OnError = "fail", max_agents: int = 5,
-                 comm_range_m: float = 70.0, image_size: tuple[int, int] | None = None):
+                 comm_range_m: float = 70.0, image_size: tuple[int, int] | None = None, recent_samples: int = 0):
         if on_error not in ("fail", "skip"):
             raise ValueError(f"on_error: expected 'fail' or 'skip', got {on_error!r}")
         if max_agents < 1:
@@ -129,6 +133,8 @@ class Opv2vDataset(Dataset):
             track.sort(key=lambda k: int(k.timestamp))
         self.skipped: dict[str, str] = {}
         self._bad: set[int] = set()
+        self._recent: OrderedDict[SampleKey, dict[str, Any]] = OrderedDict()
+        self._recent_size = int(recent_samples)
 
     def __len__(self) -> int:
         return len(self.keys)
@@ -142,6 +148,17 @@ class Opv2vDataset(Dataset):
 
     def load(self, key: SampleKey, annotation: Opv2vAnnotation | None = None) -> dict[str, Any]:
         """Read one sample (raises DatasetError naming the bad file; no skipping here)."""
+        if key in self._recent:
+            self._recent.move_to_end(key)
+            return self._recent[key]
+        sample = self._read(key, annotation)
+        if self._recent_size:
+            self._recent[key] = sample
+            if len(self._recent) > self._recent_size:
+                self._recent.popitem(last=False)
+        return sample
+
+    def _read(self, key: SampleKey, annotation: Opv2vAnnotation | None) -> dict[str, Any]:
         ann = annotation if annotation is not None else read_annotation(key.yaml_path)
         images, intrinsics, size = [], [], None
         for i in range(len(ann.intrinsics)):
