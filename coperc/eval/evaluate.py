@@ -15,7 +15,7 @@ import torch
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
-from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, ece_from_histogram,
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, confusion, ece_from_histogram,
                                  generalised_energy_distance)
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
@@ -26,6 +26,17 @@ CALIBRATION_BINS = 10
 # what a model reads from a batch: a single agent's cameras, plus the group keys of a cooperative batch
 INPUT_KEYS = ("images", "intrinsics", "cam_to_ego")
 GROUP_KEYS = ("present", "agent_to_ego", "features")
+
+
+@dataclass(frozen=True)
+class FrameFigures:
+    """One frame's contributions to `Scores` (see `Scores.measure`)."""
+
+    counts: np.ndarray                  # (3, 3) confusion counts of the fused map
+    visible: np.ndarray | None          # (1, 3) of the vehicle channel against the visible vehicles
+    calibration: np.ndarray             # (3, CALIBRATION_BINS)
+    ged: float | None                   # GED^2 of the candidates, where they differ
+    spread: tuple[np.ndarray, np.ndarray] | None   # (wrong, right) histograms of the spread
 
 
 @dataclass
@@ -46,15 +57,32 @@ class Scores:
         """One frame: fused probabilities (3, H, W), candidate probabilities (N, 3, H, W), target,
         and optionally the (H, W) footprints of the vehicles the CAV sees and the model's (3, H, W)
         uncertainty (the candidates' std, computed here when not given)."""
-        self.iou.add(fused, target)
-        if visibility is not None:
-            self.visible.add(fused[:1], target[:1] * visibility[None])
-        self.calibration += calibration_histogram(fused, target, CALIBRATION_BINS)
+        self.add_measured(self.measure(fused, candidates, target, diversity, visibility, uncertainty))
+
+    def measure(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
+                visibility: np.ndarray | None = None, uncertainty: np.ndarray | None = None) -> FrameFigures:
+        """What `add` adds for one frame, measured once: several `Scores` (the split's and its
+        weather's) can then take the same frame."""
+        visible = None if visibility is None else confusion(fused[:1], target[:1] * visibility[None])
+        ged = spread_histograms = None
         if diversity and len(candidates) > 1:
-            self.ged.append(generalised_energy_distance(candidates >= 0.5, target[None]))
+            ged = generalised_energy_distance(candidates >= 0.5, target[None])
             # std of probabilities in [0, 1] is at most 0.5: scaled to [0, 1] for the histogram
             spread = candidates.std(axis=0) if uncertainty is None else uncertainty
-            self.spread.add(2.0 * spread, fused, target)
+            spread_histograms = self.spread.histograms(2.0 * spread, fused, target)
+        return FrameFigures(confusion(fused, target), visible,
+                            calibration_histogram(fused, target, CALIBRATION_BINS), ged, spread_histograms)
+
+    def add_measured(self, frame: FrameFigures) -> None:
+        """Add one frame by its `measure`ments."""
+        self.iou.add_counts(frame.counts)
+        if frame.visible is not None:
+            self.visible.add_counts(frame.visible)
+        self.calibration += frame.calibration
+        if frame.ged is not None:
+            self.ged.append(frame.ged)
+        if frame.spread is not None:
+            self.spread.add_histograms(*frame.spread)
 
     def ece(self) -> float:
         """Expected calibration error of every cell and class of the split, 10 equal-width bins."""
@@ -125,10 +153,10 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
         fused, cands = pred["fused"].cpu().numpy(), pred["candidates"].cpu().numpy()
         spread = pred["uncertainty"].cpu().numpy()    # the model's own spread(): not computed twice
         for b, sample in enumerate(index.tolist()):
-            frame = (fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
-            scores.add(*frame)
+            frame = scores.measure(fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
+            scores.add_measured(frame)
             if weather[sample] is not None:
-                by_weather[weather[sample]].add(*frame)
+                by_weather[weather[sample]].add_measured(frame)
     summary = scores.summary()
     if by_weather:
         summary["by_weather"] = {label: part.summary() for label, part in by_weather.items()}

@@ -60,7 +60,10 @@ class IoUAccumulator:
 
     def add(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Add one frame: (C, H, W) probabilities and targets."""
-        c = confusion(prob, target, self.threshold, mask)
+        self.add_counts(confusion(prob, target, self.threshold, mask))
+
+    def add_counts(self, c: np.ndarray) -> None:
+        """Add one frame by its (C, 3) `confusion` counts."""
         self.counts = c if self.counts is None else self.counts + c
         self.frame_counts.append(c)
 
@@ -123,12 +126,21 @@ class ErrorDetector:
 
     def add(self, score: np.ndarray, prob: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD) -> None:
         """One frame: per-cell score, fused probabilities and targets, all (C, H, W)."""
-        if not len(self.wrong):
-            self.wrong, self.right = np.zeros(self.bins), np.zeros(self.bins)
+        self.add_histograms(*self.histograms(score, prob, target, threshold))
+
+    def histograms(self, score: np.ndarray, prob: np.ndarray, target: np.ndarray,
+                   threshold: float = THRESHOLD) -> tuple[np.ndarray, np.ndarray]:
+        """One frame's (wrong, right) score histograms, what `add` adds."""
         index = np.clip((np.asarray(score) * self.bins).astype(np.int64), 0, self.bins - 1)
         error = (np.asarray(prob) >= threshold) != (np.asarray(target) > 0.5)
-        self.wrong += np.bincount(index[error], minlength=self.bins)
-        self.right += np.bincount(index[~error], minlength=self.bins)
+        return np.bincount(index[error], minlength=self.bins), np.bincount(index[~error], minlength=self.bins)
+
+    def add_histograms(self, wrong: np.ndarray, right: np.ndarray) -> None:
+        """Add one frame by its `histograms`."""
+        if not len(self.wrong):
+            self.wrong, self.right = np.zeros(self.bins), np.zeros(self.bins)
+        self.wrong += wrong
+        self.right += right
 
     def auroc(self) -> float:
         """P(score of a wrong cell > score of a right cell); NaN without both kinds of cell."""
