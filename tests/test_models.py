@@ -235,17 +235,26 @@ def test_latent_head_equals_convs_over_features_and_tiled_z(layers):
     torch.manual_seed(0)
     head = LatentHead(in_channels=5, latent_dim=3, hidden=7, layers=layers).double()
     head.chunk = 10   # several cell chunks, one of them partial (6 x 4 = 24 cells)
-    features, z = torch.randn(2, 5, 6, 4, dtype=torch.float64), torch.randn(2, 4, 3, dtype=torch.float64)
+    features = torch.randn(2, 5, 6, 4, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True)
     out = head(features, z)
     assert out.shape == (2, 4, 3, 6, 4)
     # reference: the concatenation [features, z tiled over H x W] through 1x1 convs, sample by sample
     weight = torch.cat([head.features.weight, head.latent.weight], dim=1)[..., None, None]
+    reference = []
     for n in range(4):
         tiled = z[:, n, :, None, None].expand(-1, -1, 6, 4)
         h = torch.relu(F.conv2d(torch.cat([features, tiled], dim=1), weight, head.features.bias))
         for layer in head.hidden:
             h = torch.relu(F.conv2d(h, layer.weight[..., None, None], layer.bias))
-        torch.testing.assert_close(out[:, n], F.conv2d(h, head.out.weight[..., None, None], head.out.bias))
+        reference.append(F.conv2d(h, head.out.weight[..., None, None], head.out.bias))
+    reference = torch.stack(reference, dim=1)
+    torch.testing.assert_close(out, reference)
+    # and the same gradients, for every parameter and both inputs (the in-place ReLUs keep autograd right)
+    upstream = torch.randn_like(out)
+    inputs = [features, z, *head.parameters()]
+    torch.testing.assert_close(torch.autograd.grad(out, inputs, upstream),
+                               torch.autograd.grad(reference, inputs, upstream))
 
 
 def test_spread_is_the_population_std_of_the_candidates():

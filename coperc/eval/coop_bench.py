@@ -103,7 +103,8 @@ def _latent_seed(seed: int, pool_index: int) -> int:
 
 def _decode(tvb: TVB, features: torch.Tensor, samples: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     """One CAV's TVB candidates (N, 3, H, W) and fused map (3, H, W), probabilities."""
-    out = tvb.decode(features[None], {}, samples=samples, generator=torch.Generator().manual_seed(seed))
+    generator = torch.Generator().manual_seed(seed)
+    out = tvb.decode(features[None], {}, samples=samples, generator=generator, uncertainty=False)
     return torch.sigmoid(out["candidates"][0]), torch.sigmoid(out["fused"][0])
 
 

@@ -34,5 +34,5 @@ class FeatureLevelFusion:
         present = torch.ones(features.shape[:2], dtype=torch.bool)
         fused = self.model.fusion_net(features, present, to_ego, self.model.config.query_grid)
         generator = torch.Generator().manual_seed(inputs.seed)
-        out = self.model.base.decode(fused, {}, samples=self.samples, generator=generator)
+        out = self.model.base.decode(fused, {}, samples=self.samples, generator=generator, uncertainty=False)
         return torch.sigmoid(out["fused"][0])

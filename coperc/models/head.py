@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from coperc.models.config import NUM_CLASSES
@@ -25,7 +26,7 @@ class LatentHead(nn.Module):
     and `layers` + 1 small 1x1 convs run, batched over all N samples at once.
     """
 
-    chunk = 2048  # cells per pass of the per-sample part
+    chunk = 1024  # cells per pass of the per-sample part
 
     def __init__(self, in_channels: int, latent_dim: int, hidden: int, layers: int) -> None:
         super().__init__()
@@ -37,16 +38,19 @@ class LatentHead(nn.Module):
     def forward(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
         """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W)."""
         b, _, height, width = features.shape
-        f = pointwise(self.features, features.flatten(2))                 # (B, hidden, P), once
-        bias = self.latent(z)[..., None]                                  # (B, N, hidden, 1)
+        # Cells are rows (B, P, hidden): each 1x1 conv is then one matrix product with the
+        # hidden channels contiguous, and its bias and ReLU fuse into it or run in place, about
+        # twice as fast on CPU as channel-first maps with their separate bias and ReLU passes.
+        f = F.linear(features.flatten(2).transpose(1, 2), self.features.weight, self.features.bias)
+        bias = self.latent(z)[:, :, None]                                   # (B, N, 1, hidden)
         out = f.new_empty(b, z.shape[1], NUM_CLASSES, height * width)
-        # Cell chunks keep the (B, N, hidden, chunk) intermediates in cache: at N = 30 on a 128x128
-        # grid that is about 5x faster on CPU than one pass over all cells. Cells are independent.
+        # Cell chunks keep the (B, N, chunk, hidden) intermediates in cache: at N = 30 on a
+        # 128x128 grid that is several times faster on CPU than one pass. Cells are independent.
         for start in range(0, height * width, self.chunk):
-            h = torch.relu(f[:, None, :, start:start + self.chunk] + bias)   # (B, N, hidden, chunk)
+            h = torch.relu_(f[:, None, start:start + self.chunk] + bias)     # (B, N, chunk, hidden)
             for layer in self.hidden:
-                h = torch.relu(pointwise(layer, h))
-            out[..., start:start + self.chunk] = pointwise(self.out, h)
+                h = torch.relu_(F.linear(h, layer.weight, layer.bias))
+            out[..., start:start + self.chunk] = F.linear(h, self.out.weight, self.out.bias).transpose(-1, -2)
         return out.view(b, z.shape[1], NUM_CLASSES, height, width)
 
 

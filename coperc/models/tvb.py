@@ -88,11 +88,13 @@ class TVB(nn.Module):
         return out
 
     def decode(self, x: torch.Tensor, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
-               generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
+               generator: torch.Generator | None = None, uncertainty: bool = True
+               ) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
         """Everything after the encoder: BEV features x (B, C, h, w) on `config.query_grid` -> `forward`'s outputs.
 
         batch is read only for the optional targets "bev" and "visibility"; CooperativeTVB calls
-        this on the fused features of several agents.
+        this on the fused features of several agents. uncertainty False leaves out "uncertainty"
+        (the spread costs a pass over every candidate, which the run's vehicles and fusion skip).
         """
         cfg = self.config
         n = samples or (cfg.train_samples if self.training else cfg.samples)
@@ -102,8 +104,9 @@ class TVB(nn.Module):
         candidates = self.head(features, gaussian_sample(mu_p, log_sigma_p, n, generator))
         probs = torch.sigmoid(candidates)
         fused = self.fusion(probs)
-        out: dict[str, torch.Tensor | dict[str, torch.Tensor]] = {
-            "candidates": candidates, "fused": fused, "uncertainty": spread(probs)}
+        out: dict[str, torch.Tensor | dict[str, torch.Tensor]] = {"candidates": candidates, "fused": fused}
+        if uncertainty:
+            out["uncertainty"] = spread(probs)
         if "bev" not in batch:
             return out
 

@@ -79,7 +79,7 @@ class VehicleNode:
         # Latent draws seeded by (scenario seed, frame, vehicle): a rerun gives the same candidates.
         generator = torch.Generator().manual_seed(self.sweep.latent_seed(frame.index, cav))
         features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
-        out = self.model.decode(features, {}, samples=self.samples, generator=generator)
+        out = self.model.decode(features, {}, samples=self.samples, generator=generator, uncertainty=False)
         candidates = torch.sigmoid(out["candidates"][0]).numpy()
         fused = torch.sigmoid(out["fused"][0]).numpy()
         t2 = time.perf_counter()
