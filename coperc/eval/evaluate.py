@@ -15,7 +15,7 @@ import torch
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
-from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, confusion, ece_from_histogram,
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, ece_from_histogram,
                                  generalised_energy_distance)
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
@@ -63,14 +63,14 @@ class Scores:
                 visibility: np.ndarray | None = None, uncertainty: np.ndarray | None = None) -> FrameFigures:
         """What `add` adds for one frame, measured once: several `Scores` (the split's and its
         weather's) can then take the same frame."""
-        visible = None if visibility is None else confusion(fused[:1], target[:1] * visibility[None])
+        visible = None if visibility is None else self.visible.measure(fused[:1], target[:1] * visibility[None])
         ged = spread_histograms = None
         if diversity and len(candidates) > 1:
             ged = generalised_energy_distance(candidates >= 0.5, target[None])
             # std of probabilities in [0, 1] is at most 0.5: scaled to [0, 1] for the histogram
             spread = candidates.std(axis=0) if uncertainty is None else uncertainty
             spread_histograms = self.spread.histograms(2.0 * spread, fused, target)
-        return FrameFigures(confusion(fused, target), visible,
+        return FrameFigures(self.iou.measure(fused, target), visible,
                             calibration_histogram(fused, target, CALIBRATION_BINS), ged, spread_histograms)
 
     def add_measured(self, frame: FrameFigures) -> None:

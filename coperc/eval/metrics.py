@@ -60,10 +60,14 @@ class IoUAccumulator:
 
     def add(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> None:
         """Add one frame: (C, H, W) probabilities and targets."""
-        self.add_counts(confusion(prob, target, self.threshold, mask))
+        self.add_counts(self.measure(prob, target, mask))
+
+    def measure(self, prob: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
+        """One frame's (C, 3) `confusion` counts at this accumulator's threshold, what `add` adds."""
+        return confusion(prob, target, self.threshold, mask)
 
     def add_counts(self, c: np.ndarray) -> None:
-        """Add one frame by its (C, 3) `confusion` counts."""
+        """Add one frame by its (C, 3) `measure` counts."""
         self.counts = c if self.counts is None else self.counts + c
         self.frame_counts.append(c)
 
