@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from coperc.models.config import NUM_CLASSES
@@ -41,7 +40,7 @@ class LatentHead(nn.Module):
         # Cells are rows (B, P, hidden): each 1x1 conv is then one matrix product with the
         # hidden channels contiguous, and its bias and ReLU fuse into it or run in place, about
         # twice as fast on CPU as channel-first maps with their separate bias and ReLU passes.
-        f = F.linear(features.flatten(2).transpose(1, 2), self.features.weight, self.features.bias)
+        f = self.features(features.flatten(2).transpose(1, 2))                 # (B, P, hidden), once
         bias = self.latent(z)[:, :, None]                                   # (B, N, 1, hidden)
         out = f.new_empty(b, z.shape[1], NUM_CLASSES, height * width)
         # Cell chunks keep the (B, N, chunk, hidden) intermediates in cache: at N = 30 on a
@@ -49,8 +48,8 @@ class LatentHead(nn.Module):
         for start in range(0, height * width, self.chunk):
             h = torch.relu_(f[:, None, start:start + self.chunk] + bias)     # (B, N, chunk, hidden)
             for layer in self.hidden:
-                h = torch.relu_(F.linear(h, layer.weight, layer.bias))
-            out[..., start:start + self.chunk] = F.linear(h, self.out.weight, self.out.bias).transpose(-1, -2)
+                h = torch.relu_(layer(h))
+            out[..., start:start + self.chunk] = self.out(h).transpose(-1, -2)
         return out.view(b, z.shape[1], NUM_CLASSES, height, width)
 
 
