@@ -22,7 +22,9 @@ default peers are seen at capture time, all of them, with exact poses.
 `init_from` file instead (checkpoint.py, extra["base"]). A cooperative run with the encoder
 frozen runs it once over every CAV sample before training and trains on the cached BEV
 features: one step then costs about what the decoder costs, and every cooperative model shares
-the encoder of the single-agent TVB, as the vehicles of a run do.
+the encoder of the single-agent TVB, as the vehicles of a run do. Those groups and features are
+the same for every fusion trained over one TVB: the first run writes them to a disk cache
+(`feature_cache`, coperc/data/feature_cache.py) and the others read them in seconds.
 """
 
 from __future__ import annotations
@@ -37,6 +39,7 @@ from typing import Any
 
 import torch
 
+from coperc.data.feature_cache import groups_with_features
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
 from coperc.errors import CopercError
@@ -221,8 +224,12 @@ def plot_curves(log_path: Path, out_png: Path) -> None:
 
 
 def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: bool = False,
-          device: str = "cpu") -> dict[str, Any]:
-    """Train one model; returns the best validation figures. See the module docstring for files."""
+          device: str = "cpu", feature_cache: Path | None = None) -> dict[str, Any]:
+    """Train one model; returns the best validation figures. See the module docstring for files.
+
+    feature_cache: where a cooperative run with the encoder frozen keeps its groups and their
+    encoder features between runs (coperc.data.feature_cache); None reads and encodes them anew.
+    """
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if config.threads:
@@ -230,23 +237,6 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     torch.manual_seed(config.seed)
     model_config = config.model_config()
     kind, coop = config.model_kind, bool(config.fusion)
-    train_split: SplitInMemory | GroupsInMemory
-    val_split: SplitInMemory | GroupsInMemory
-    delayed_split: GroupsInMemory | None = None
-    if coop:
-        groups = {"max_agents": config.max_agents, "comm_range_m": config.comm_range_m}
-        train_split = GroupsInMemory.load(data, "train", egos="all", **groups)
-        val_split = GroupsInMemory.load(data, "validate", limit=config.val_limit or None, egos="first", **groups)
-        if config.augment_delayed:
-            delayed_split = GroupsInMemory.load(data, "train", egos="all", peer_delay=config.augment_delay, **groups)
-            if delayed_split.names != train_split.names:
-                raise TrainConfigError(f"{data}/train: the groups with late peers do not line up with the others")
-    else:
-        train_split = SplitInMemory.load(data, "train")
-        val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
-    check_grid(model_config, train_split, f"{data}/train")
-    check_grid(model_config, val_split, f"{data}/validate")
-
     model = checkpoint.build_model(kind, model_config, config.fusion_spec()).to(device)
     frozen = [checkpoint.tvb_part(model, part) for part in config.freeze]
     for part in frozen:
@@ -271,12 +261,31 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
             init_weights(model, config.init_from, device)
         if config.encoder_from:
             init_encoder(model, config.encoder_from, device)
-        if log_path.exists():
-            log_path.unlink()
-    if coop and "encoder" in config.freeze:
-        for split in (train_split, val_split, delayed_split):
-            if split is not None:
-                split.cache_features(model.base.encoder, device=device)
+
+    train_split: SplitInMemory | GroupsInMemory
+    val_split: SplitInMemory | GroupsInMemory
+    delayed_split: GroupsInMemory | None = None
+    if coop:
+        def load_groups(split: str, **options: Any) -> GroupsInMemory:
+            options |= {"max_agents": config.max_agents, "comm_range_m": config.comm_range_m}
+            if "encoder" not in config.freeze:
+                return GroupsInMemory.load(data, split, **options)
+            return groups_with_features(data, split, model.base.encoder, repr(model_config),
+                                        cache_dir=feature_cache, device=device, **options)
+
+        train_split = load_groups("train", egos="all")
+        val_split = load_groups("validate", limit=config.val_limit or None, egos="first")
+        if config.augment_delayed:
+            delayed_split = load_groups("train", egos="all", peer_delay=config.augment_delay)
+            if delayed_split.names != train_split.names:
+                raise TrainConfigError(f"{data}/train: the groups with late peers do not line up with the others")
+    else:
+        train_split = SplitInMemory.load(data, "train")
+        val_split = SplitInMemory.load(data, "validate", limit=config.val_limit or None)
+    check_grid(model_config, train_split, f"{data}/train")
+    check_grid(model_config, val_split, f"{data}/validate")
+    if not resume and log_path.exists():
+        log_path.unlink()     # only once the data has loaded: a bad --data keeps the old run's log
 
     generator = torch.Generator().manual_seed(config.seed + step)
     order = torch.randperm(len(train_split), generator=generator)

@@ -17,6 +17,12 @@ TINY_MODEL = {"bev_height": 32, "bev_width": 32, "bev_resolution": 2.0, "backbon
               "head_channels": 8}
 
 
+@pytest.fixture(autouse=True)
+def _cache_in_tmp(tmp_path_factory, monkeypatch) -> None:
+    """Caches a test writes by default (`coperc train`'s feature cache) go to a temporary folder."""
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.mktemp("cache")))
+
+
 @pytest.fixture
 def tiny_model() -> dict:
     """ModelConfig overrides (a fresh dict per test) for the tiny dataset's grid."""
@@ -38,3 +44,23 @@ def tiny_data(tmp_path_factory) -> Path:
         assert main(["dataset", str(scenario), "--frames", str(frames), "--out", str(root / "ds"),
                      "--split", split]) == 0
     return root / "ds"
+
+
+@pytest.fixture
+def frozen_coop_setup(tiny_model, tmp_path):
+    """A cooperative training config with the encoder, prior and posterior frozen, and the TVB it
+    starts from: (config path, start checkpoint path, that TVB). Steps and val_every are 3."""
+    import torch
+
+    from coperc.models import PRESETS, ModelConfig, build_model, save
+
+    doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 3, "batch_size": 2, "val_every": 3,
+           "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0,
+           "freeze": ["encoder", "prior", "posterior"]}
+    config = tmp_path / "train.yaml"
+    config.write_text(yaml.safe_dump(doc))
+    start = tmp_path / "single.pt"
+    torch.manual_seed(0)
+    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **tiny_model}))
+    save(start, single, single.config)
+    return config, start, single

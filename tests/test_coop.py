@@ -292,16 +292,9 @@ def test_delayed_and_lost_peers(tiny_data):
     assert torch.equal(kept.present, now.present) and torch.equal(kept.slots, now.slots)
 
 
-def test_train_with_frozen_parts(tiny_data, tiny_model, tmp_path):
-    doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 3, "batch_size": 2, "val_every": 3,
-           "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0,
-           "freeze": ["encoder", "prior", "posterior"]}
-    config = tmp_path / "train.yaml"
-    config.write_text(yaml.safe_dump(doc))
-    start = tmp_path / "single.pt"
-    torch.manual_seed(0)
-    single = build_model("tvb", ModelConfig.from_dict({**PRESETS["tvb"].to_dict(), **tiny_model}))
-    save(start, single, single.config)
+def test_train_with_frozen_parts(tiny_data, frozen_coop_setup, tmp_path):
+    config, start, single = frozen_coop_setup
+    doc = yaml.safe_load(config.read_text())
     out = tmp_path / "run"
     assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
                  "--fusion", "attfuse", "--init-from", str(start)]) == 0

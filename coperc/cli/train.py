@@ -29,16 +29,26 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                    help="start from the weights of this TVB checkpoint (overrides the config's `init_from`)")
     p.add_argument("--seed", type=int, default=None,
                    help="seed of initialisation, batch order and latent draws (overrides the config's `seed`)")
+    cache = p.add_mutually_exclusive_group()
+    cache.add_argument("--feature-cache", default=None, metavar="DIR", type=Path,
+                       help="with --fusion and the encoder frozen: keep the groups and their encoder "
+                            "features in DIR, so that the next fusion trained over the same TVB and data "
+                            "skips minutes of reading and encoding (default: $XDG_CACHE_HOME/coperc/"
+                            "features or ~/.cache/coperc/features; about 0.26 MB a CAV sample for the default model)")
+    cache.add_argument("--no-feature-cache", action="store_true",
+                       help="read and encode the groups anew, writing no cache")
     p.set_defaults(run=cmd_train)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train TVB, the CVT baseline or a cooperative TVB (--fusion) on an OPV2V-layout dataset."""
+    from coperc.data.feature_cache import default_cache_dir
     from coperc.train import load_train_config, train
 
     device = torch_device(args.device)
     config = load_train_config(args.config, {"fusion": args.fusion, "init_from": args.init_from, "seed": args.seed})
-    best = train(config, args.data, args.out, resume=args.resume, device=device)
+    cache = None if args.no_feature_cache else args.feature_cache or default_cache_dir()
+    best = train(config, args.data, args.out, resume=args.resume, device=device, feature_cache=cache)
     iou = best.get("iou_cvt", {})
     print(f"best validation step {best.get('step')}: IoU " + ", ".join(
         f"{k} {v:.3f}" for k, v in iou.items() if v is not None) + f"; weights in {Path(args.out) / 'best.pt'}")

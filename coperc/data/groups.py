@@ -30,6 +30,8 @@ class GroupsInMemory:
     int64 how many simulated frames each agent's sample is older than the ego's; the ego's
     targets bev bool (G, 3, Hb, Wb), visibility and visibility_corp bool (G, Hb, Wb).
     `names` are "scenario/ego_cav/timestamp"; `skipped` lists bad files left out (path -> reason).
+    Groups read from a feature cache (coperc.data.feature_cache) hold `features` and no images
+    (images has length 0).
     """
 
     images: torch.Tensor
@@ -126,6 +128,8 @@ class GroupsInMemory:
     def cache_features(self, encoder: torch.nn.Module, batch_size: int = 16, device: str = "cpu") -> None:
         """Run a (frozen) encoder once over every pooled CAV sample and keep its BEV features;
         from then on `batch` hands out "features" instead of images (much cheaper to train on)."""
+        if len(self.images) != len(self.intrinsics):
+            raise ValueError("these groups hold no images (read from a feature cache): nothing to encode")
         was_training = encoder.training
         encoder.eval()
         chunks = []
