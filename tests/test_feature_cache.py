@@ -38,7 +38,8 @@ def test_a_second_load_reads_the_cache_and_gets_the_same_groups(tiny_data, tmp_p
     fresh.cache_features(encoder)
     first = _cached(tiny_data, tmp_path, encoder)
     assert "cached in" in capsys.readouterr().err
-    assert len(list(tmp_path.iterdir())) == 1
+    (path,) = tmp_path.iterdir()
+    assert torch.load(path, weights_only=True)["groups"]["images"].untyped_storage().nbytes() == 0   # no pixels
     torch.testing.assert_close(first.features, fresh.features)
 
     def no_reading(*args, **kwargs):

@@ -101,7 +101,8 @@ def _build(root: str | Path, split: str, encoder: torch.nn.Module, device: str,
 
 def _state(groups: GroupsInMemory) -> dict[str, Any]:
     state = {field.name: getattr(groups, field.name) for field in dataclasses.fields(groups)}
-    state["images"] = groups.images[:0]    # the shape of a sample, no pixels
+    # the shape of a sample, no pixels (a slice would be saved with the whole storage under it)
+    state["images"] = torch.empty((0,) + groups.images.shape[1:], dtype=groups.images.dtype)
     return {"format": FORMAT, "groups": state}
 
 
