@@ -5,8 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, confusion, expected_calibration_error,
-                                 generalised_energy_distance, iou_from_counts)
+from coperc.eval.evaluate import SWEPT_THRESHOLDS, Scores
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, confusion, confusion_by_threshold,
+                                 expected_calibration_error, generalised_energy_distance, iou_from_counts)
 
 
 def test_iou_against_set_definition():
@@ -93,3 +94,31 @@ def test_bootstrap_interval_holds_the_estimate_and_narrows_with_more_frames():
     for _ in range(5):
         same.add(np.ones((1, 2, 2)), np.array([[[1, 0], [1, 1]]]))
     np.testing.assert_allclose(same.bootstrap()["cvt"], [[0.75, 0.75]])
+
+
+def test_threshold_curve_against_brute_force():
+    rng = np.random.default_rng(3)
+    frames = [(rng.random((3, 16, 16)), rng.random((3, 16, 16)) < 0.3) for _ in range(4)]
+    thresholds = (0.2, 0.5, 0.7)
+    counts = confusion_by_threshold(frames[0][0], frames[0][1], thresholds)
+    for i, t in enumerate(thresholds):
+        assert np.array_equal(counts[i], confusion(frames[0][0], frames[0][1], t))
+
+    scores = Scores()
+    for prob, target in frames:
+        scores.add(prob, prob[None], target, diversity=False)
+    summary = scores.summary()
+    curve = summary["by_threshold"]
+    assert curve["thresholds"] == list(SWEPT_THRESHOLDS)
+    prob = np.stack([f[0] for f in frames])
+    target = np.stack([f[1] for f in frames])
+    for c, name in enumerate(("vehicle", "drivable", "lane")):
+        for i, t in enumerate(SWEPT_THRESHOLDS):
+            pred, true = prob[:, c] >= t, target[:, c]
+            tp, fp, fn = (pred & true).sum(), (pred & ~true).sum(), (~pred & true).sum()
+            assert curve["precision"][name][i] == pytest.approx(tp / (tp + fp))
+            assert curve["recall"][name][i] == pytest.approx(tp / (tp + fn))
+            assert curve["iou_cvt"][name][i] == pytest.approx(tp / (tp + fp + fn))
+        assert curve["iou_cvt"][name][SWEPT_THRESHOLDS.index(0.5)] == pytest.approx(summary["iou_cvt"][name])
+        assert np.all(np.diff(curve["recall"][name]) <= 0)      # a higher threshold never finds more
+

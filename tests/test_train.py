@@ -45,6 +45,10 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tiny_model, tmp_pa
     figures = json.loads(report.read_text())["models"][str(out / "best.pt")]
     assert set(figures["iou_opv2v"]) == {"vehicle", "drivable", "lane", "vehicle_visible"} and 0.0 <= figures["ece"] <= 1.0
     assert "ged2" in figures
+    curve = figures["by_threshold"]
+    at_half = curve["thresholds"].index(0.5)
+    assert curve["iou_cvt"]["drivable"][at_half] == pytest.approx(figures["iou_cvt"]["drivable"])
+    assert "accumulated IoU at its best threshold: " in capsys.readouterr().out
     # The test split is one episode, so its one weather's figures are the split's.
     (weather, part), = figures["by_weather"].items()
     assert weather.split(", ")[0] in ("day", "dusk", "night") and weather.split(", ")[1] in ("dry", "rain")

@@ -63,6 +63,14 @@ def cmd_eval(args: argparse.Namespace) -> int:
             f"{k} {v:.3f}" for k, v in figures["iou_cvt"].items() if v is not None)
               + "; per-frame " + ", ".join(f"{k} {v:.3f}" for k, v in figures["iou_opv2v"].items() if v is not None)
               + f"; ECE {figures['ece']:.4f}" + (f"; GED2 {figures['ged2']:.3f}" if "ged2" in figures else ""))
+        curve = figures["by_threshold"]
+        peaks = []
+        for name, values in curve["iou_cvt"].items():
+            known = [(v, t) for v, t in zip(values, curve["thresholds"]) if v is not None]
+            if known:
+                best, at = max(known)
+                peaks.append(f"{name} {best:.3f} at {at:g}")
+        print("  accumulated IoU at its best threshold: " + ", ".join(peaks) + " (by_threshold in the JSON)")
         for weather, part in figures.get("by_weather", {}).items():
             print(f"  {weather} ({part['frames']} frames): per-frame " + ", ".join(
                 f"{k} {v:.3f}" for k, v in part["iou_opv2v"].items() if v is not None) + f"; ECE {part['ece']:.4f}")

@@ -15,14 +15,17 @@ import torch
 
 from coperc.data.groups import GroupsInMemory
 from coperc.data.memory import SplitInMemory
-from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, ece_from_histogram,
-                                 generalised_energy_distance)
+from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, confusion_by_threshold,
+                                 ece_from_histogram, generalised_energy_distance)
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
 from coperc.progress import progress
 
 CLASS_NAMES = ("vehicle", "drivable", "lane")
 CALIBRATION_BINS = 10
+# thresholds of the accumulated precision / recall / IoU curve ("by_threshold"): where a class's
+# IoU would peak, and what the fixed 0.5 of OPV2V scoring trades between precision and recall
+SWEPT_THRESHOLDS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 # what a model reads from a batch: a single agent's cameras, plus the group keys of a cooperative batch
 INPUT_KEYS = ("images", "intrinsics", "cam_to_ego")
 GROUP_KEYS = ("present", "agent_to_ego", "features")
@@ -37,6 +40,7 @@ class FrameFigures:
     calibration: np.ndarray             # (3, CALIBRATION_BINS)
     ged: float | None                   # GED^2 of the candidates, where they differ
     spread: tuple[np.ndarray, np.ndarray] | None   # (wrong, right) histograms of the spread
+    swept: np.ndarray                   # (len(SWEPT_THRESHOLDS), 3, 3) confusion counts of the fused map
 
 
 @dataclass
@@ -51,6 +55,7 @@ class Scores:
     calibration: np.ndarray = field(default_factory=lambda: np.zeros((3, CALIBRATION_BINS)))
     # the candidates' per-cell spread (std of their probabilities) against the fused map's errors
     spread: ErrorDetector = field(default_factory=ErrorDetector)
+    swept: np.ndarray = field(default_factory=lambda: np.zeros((len(SWEPT_THRESHOLDS), NUM_CLASSES, 3), np.int64))
 
     def add(self, fused: np.ndarray, candidates: np.ndarray, target: np.ndarray, diversity: bool,
             visibility: np.ndarray | None = None, uncertainty: np.ndarray | None = None) -> None:
@@ -71,7 +76,8 @@ class Scores:
             spread = candidates.std(axis=0) if uncertainty is None else uncertainty
             spread_histograms = self.spread.histograms(2.0 * spread, fused, target)
         return FrameFigures(self.iou.measure(fused, target), visible,
-                            calibration_histogram(fused, target, CALIBRATION_BINS), ged, spread_histograms)
+                            calibration_histogram(fused, target, CALIBRATION_BINS), ged, spread_histograms,
+                            confusion_by_threshold(fused, target, SWEPT_THRESHOLDS))
 
     def add_measured(self, frame: FrameFigures) -> None:
         """Add one frame by its `measure`ments."""
@@ -79,6 +85,7 @@ class Scores:
         if frame.visible is not None:
             self.visible.add_counts(frame.visible)
         self.calibration += frame.calibration
+        self.swept += frame.swept
         if frame.ged is not None:
             self.ged.append(frame.ged)
         if frame.spread is not None:
@@ -98,6 +105,7 @@ class Scores:
             "mean_iou_opv2v": finite_or_none(np.nanmean(opv2v)),  # over the three classes
             "mean_iou_cvt": finite_or_none(np.nanmean(cvt)),
             "ece": self.ece(),
+            "by_threshold": self.threshold_curve(),
         }
         if self.visible.frame_counts:
             out["iou_opv2v"]["vehicle_visible"] = finite_or_none(self.visible.opv2v()[0])
@@ -111,6 +119,17 @@ class Scores:
             wrong, right = self.spread.mean_score()
             out["spread"] = {"auroc_as_error_detector": finite_or_none(self.spread.auroc()),
                              "mean_where_wrong": wrong / 2.0, "mean_where_right": right / 2.0}
+        return out
+
+
+    def threshold_curve(self) -> dict[str, object]:
+        """Accumulated precision, recall and IoU per class at each of SWEPT_THRESHOLDS."""
+        tp, fp, fn = (self.swept[..., k].astype(np.float64) for k in range(3))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            curves = {"precision": tp / (tp + fp), "recall": tp / (tp + fn), "iou_cvt": tp / (tp + fp + fn)}
+        out: dict[str, object] = {"thresholds": list(SWEPT_THRESHOLDS)}
+        for name, values in curves.items():
+            out[name] = {n: [finite_or_none(v) for v in values[:, c]] for c, n in enumerate(CLASS_NAMES)}
         return out
 
 

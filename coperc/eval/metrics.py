@@ -34,6 +34,11 @@ def confusion(prob: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD
     return np.stack([tp, fp, fn], axis=-1).astype(np.int64)
 
 
+def confusion_by_threshold(prob: np.ndarray, target: np.ndarray, thresholds: tuple[float, ...]) -> np.ndarray:
+    """(T, C, 3) confusion counts, one `confusion` per threshold (ascending or not)."""
+    return np.stack([confusion(prob, target, t) for t in thresholds])
+
+
 def iou_from_counts(counts: np.ndarray) -> np.ndarray:
     """IoU per class from (C, 3) counts; a class with no positive anywhere scores NaN."""
     tp, fp, fn = counts[..., 0], counts[..., 1], counts[..., 2]
