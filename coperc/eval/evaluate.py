@@ -121,7 +121,6 @@ class Scores:
                              "mean_where_wrong": wrong / 2.0, "mean_where_right": right / 2.0}
         return out
 
-
     def threshold_curve(self) -> dict[str, object]:
         """Accumulated precision, recall and IoU per class at each of SWEPT_THRESHOLDS."""
         tp, fp, fn = (self.swept[..., k].astype(np.float64) for k in range(3))

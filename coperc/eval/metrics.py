@@ -35,7 +35,7 @@ def confusion(prob: np.ndarray, target: np.ndarray, threshold: float = THRESHOLD
 
 
 def confusion_by_threshold(prob: np.ndarray, target: np.ndarray, thresholds: tuple[float, ...]) -> np.ndarray:
-    """(T, C, 3) confusion counts, one `confusion` per threshold (ascending or not)."""
+    """(T, C, 3) confusion counts: `confusion` at each of the T thresholds."""
     return np.stack([confusion(prob, target, t) for t in thresholds])
 
 
