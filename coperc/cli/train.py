@@ -34,7 +34,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="with --fusion and the encoder frozen: keep the groups and their encoder "
                             "features in DIR, so that the next fusion trained over the same TVB and data "
                             "skips minutes of reading and encoding (default: $XDG_CACHE_HOME/coperc/"
-                            "features or ~/.cache/coperc/features; about 0.26 MB a CAV sample for the default model)")
+                            "features or ~/.cache/coperc/features; about 0.35 MB a group at the default sizes)")
     cache.add_argument("--no-feature-cache", action="store_true",
                        help="read and encode the groups anew, writing no cache")
     p.set_defaults(run=cmd_train)
