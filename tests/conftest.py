@@ -5,9 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 import yaml
 
 from coperc.cli import main
+from coperc.models import PRESETS, ModelConfig, build_model, save
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -50,10 +52,6 @@ def tiny_data(tmp_path_factory) -> Path:
 def frozen_coop_setup(tiny_model, tmp_path):
     """A cooperative training config with the encoder, prior and posterior frozen, and the TVB it
     starts from: (config path, start checkpoint path, that TVB). Steps and val_every are 3."""
-    import torch
-
-    from coperc.models import PRESETS, ModelConfig, build_model, save
-
     doc = {"kind": "tvb", "preset": "tvb", "model": tiny_model, "steps": 3, "batch_size": 2, "val_every": 3,
            "warmup_steps": 1, "threads": 1, "val_samples": 2, "comm_range_m": 100.0,
            "freeze": ["encoder", "prior", "posterior"]}
