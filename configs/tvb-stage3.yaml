@@ -8,6 +8,8 @@
 kind: tvb
 preset: tvb
 model:
+  latent_stride: 1            # the paper's per-cell head and per-candidate BAF, as this stage was trained
+  baf_per_candidate: true
   kl_warmup_steps: 0
 init_from: coperc/weights/tvb.pt
 steps: 2000

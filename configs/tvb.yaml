@@ -9,6 +9,8 @@
 kind: tvb
 preset: tvb
 model:
+  latent_stride: 1            # the paper's per-cell head and per-candidate BAF, as this stage was trained
+  baf_per_candidate: true
   kl_warmup_steps: 300
 encoder_from: coperc/weights/cvt.pt
 steps: 2000

@@ -18,8 +18,9 @@ with its pose then, as a late message is), and each peer is dropped with `augmen
 default peers are seen at capture time, all of them, with exact poses.
 
 `freeze` keeps TVB parts at their `init_from` weights: they get no gradient, stay in eval mode
-(BatchNorm statistics included) and are not written to the checkpoints, which point at the
-`init_from` file instead (checkpoint.py, extra["base"]). A cooperative run with the encoder
+(BatchNorm statistics included). A cooperative run does not write them to its checkpoints, which
+point at the `init_from` file instead (checkpoint.py, extra["base"]); a single-agent run writes
+its whole model, so that its weights stand alone. A cooperative run with the encoder
 frozen runs it once over every CAV sample before training and trains on the cached BEV
 features: one step then costs about what the decoder costs, and every cooperative model shares
 the encoder of the single-agent TVB, as the vehicles of a run do. Those groups and features are
@@ -48,6 +49,8 @@ from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS, build_feature_fu
 from coperc.models import checkpoint
 from coperc.models.config import PRESETS, ModelConfig
 from coperc.models.coop import CooperativeTVB
+from coperc.models.head import CoarseLatentHead, LatentHead
+from coperc.models.tvb import TVB
 from coperc.progress import progress
 from coperc.validate import expected, read_yaml, unknown_keys
 
@@ -243,7 +246,9 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         part.requires_grad_(False)
     trainable = [p for p in model.parameters() if p.requires_grad]
     optimiser = torch.optim.AdamW(trainable, lr=config.lr, weight_decay=config.weight_decay)
-    frozen_save = {"frozen_from": config.init_from or None, "frozen": list(config.freeze)}
+    # a cooperative checkpoint points at its frozen parts (a few hundred kB over the TVB every vehicle
+    # runs); a single-agent TVB is written whole, so that its best.pt can replace its init_from file
+    frozen_save = {"frozen_from": config.init_from or None, "frozen": list(config.freeze)} if coop else {}
     log_path, last_path, best_path = out / "log.jsonl", out / "last.pt", out / "best.pt"
     step, best = 0, {"mean_iou_cvt": -1.0}
     if resume:
@@ -354,11 +359,27 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") 
     if type(source) is not type(target):
         raise TrainConfigError(f"init_from: {path} holds a {saved.kind} model, which cannot start a "
                                f"{getattr(model, 'kind', type(model).__name__)} model")
+    state = source.state_dict()
+    if isinstance(target, TVB) and isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead):
+        state = coarse_head_state(state, target)
     try:
-        target.load_state_dict(source.state_dict())
+        target.load_state_dict(state)
     except RuntimeError as err:
         raise TrainConfigError(f"init_from: {path}: its weights do not fit this run's model config "
                                f"({' '.join(str(err).split())[:400]})") from None
+
+
+def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, torch.Tensor]:
+    """A per-cell-head TVB's state for `target`, whose head is a CoarseLatentHead: the per-cell
+    head's feature, hidden and output layers become the mean part (its latent layer is dropped)
+    and the residual keeps `target`'s own start, zero at the output, so `target` begins with the
+    source's candidate at z = 0 for every sample."""
+    out = {k: v for k, v in state.items() if not k.startswith("head.")}
+    for key, value in state.items():
+        if key.startswith("head.") and not key.startswith("head.latent."):
+            out["head.mean." + key[len("head."):]] = value
+    out.update({"head." + k: v for k, v in target.head.state_dict().items() if k.startswith("residual.")})
+    return out
 
 
 def init_encoder(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:

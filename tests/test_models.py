@@ -15,7 +15,7 @@ from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, lo
 from coperc.models.cflow import (ConditionalPlanarFlow, gaussian_kl, gaussian_log_prob, gaussian_sample,
                                  planar_reparameterise, planar_step)
 from coperc.models.baf import BevAttentionFusion
-from coperc.models.head import LatentHead
+from coperc.models.head import CoarseLatentHead, LatentHead, bilinear_matrix
 from coperc.models.losses import kl_terms
 from coperc.models.tvb import spread
 from coperc.sim.camera import CameraRig
@@ -165,6 +165,7 @@ ABLATIONS = {
     "latent2": {"latent_dim": 2},
     "visibility": {"use_visibility": True, "kl_warmup_steps": 10, "free_nats": 0.5},
     "unet_decoder": {"decoder_over_prior": True},   # the paper's decoder (the preset has CVT's)
+    "per_cell_head": {"latent_stride": 1, "baf_per_candidate": True},  # the paper's head and BAF
 }
 
 
@@ -281,6 +282,86 @@ def test_baf_matches_a_candidate_by_candidate_reference():
         torch.testing.assert_close(fused[b], expected)
 
 
+@pytest.mark.parametrize("size_in,factor", [(1, 4), (3, 2), (8, 4), (5, 8)])
+def test_bilinear_matrix_is_interpolates_bilinear_upsampling(size_in, factor):
+    v = torch.randn(2, 3, size_in, size_in + 2)
+    up = bilinear_matrix(size_in, factor) @ v @ bilinear_matrix(size_in + 2, factor).T
+    torch.testing.assert_close(up, F.interpolate(v, scale_factor=factor, mode="bilinear", align_corners=False))
+
+
+def test_coarse_head_is_the_mean_mlp_plus_an_upsampled_residual_per_sample():
+    torch.manual_seed(0)
+    head = CoarseLatentHead(in_channels=6, latent_dim=3, hidden=8, layers=1, stride=4, grid_hw=(16, 12)).double()
+    features = torch.randn(2, 6, 16, 12, dtype=torch.float64, requires_grad=True)
+    z = torch.randn(2, 5, 3, dtype=torch.float64)
+    fresh = head(features, z)
+    assert fresh.shape == (2, 5, 3, 16, 12)
+    # a fresh head: the residual's output layer is zero, so every candidate is the mean part
+    torch.testing.assert_close(fresh, head.mean(features).expand(-1, 5, -1, -1, -1))
+    torch.nn.init.normal_(head.residual.out.weight)
+    out = head(features, z)
+    coarse = F.avg_pool2d(features, 4)
+    residual = head.residual(coarse, z).flatten(0, 1)
+    expected = head.mean(features) + F.interpolate(residual, scale_factor=4, mode="bilinear",
+                                                   align_corners=False).unflatten(0, (2, 5))
+    torch.testing.assert_close(out, expected)
+    assert (out[:, 0] - out[:, 1]).abs().amax() > 1e-3           # the samples now differ
+    upstream = torch.randn_like(out)
+    inputs = [features, *head.parameters()]
+    torch.testing.assert_close(torch.autograd.grad(out, inputs, upstream),
+                               torch.autograd.grad(expected, inputs, upstream))
+
+
+def test_latent_head_without_latent_takes_no_z():
+    head = LatentHead(in_channels=4, latent_dim=0, hidden=8, layers=1)
+    assert head(torch.randn(2, 4, 3, 3)).shape == (2, 1, 3, 3, 3)
+    with pytest.raises(ValueError, match="latent_dim"):
+        head(torch.randn(2, 4, 3, 3), torch.randn(2, 5, 2))
+    with pytest.raises(ValueError, match="latent_dim"):
+        LatentHead(in_channels=4, latent_dim=2, hidden=8, layers=1)(torch.randn(2, 4, 3, 3))
+
+
+@pytest.mark.parametrize("stride", [3, 64])
+def test_latent_stride_must_be_a_power_of_two_dividing_the_grid(stride):
+    with pytest.raises(ValueError, match="latent_stride"):
+        dataclasses.replace(SMALL, latent_stride=stride)
+
+
+def test_per_cell_tvb_starts_a_coarse_one_with_its_candidate_at_z_zero(tmp_path):
+    from coperc.train import init_weights
+    torch.manual_seed(0)
+    per_cell = dataclasses.replace(SMALL, latent_stride=1)
+    source = build_model("tvb", per_cell).eval()
+    save(tmp_path / "tvb.pt", source, per_cell)
+    target = build_model("tvb", SMALL).eval()
+    assert isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead)
+    init_weights(target, tmp_path / "tvb.pt")
+    for name in ("encoder", "prior", "posterior", "flow", "decoder", "fusion"):
+        for (key, a), b in zip(getattr(source, name).state_dict().items(), getattr(target, name).state_dict().values()):
+            assert torch.equal(a, b), f"{name}.{key}"
+    features = torch.randn(1, source.decoder.out_channels, 32, 32)
+    with torch.no_grad():
+        torch.testing.assert_close(target.head(features, torch.randn(1, 4, SMALL.latent_dim)),
+                                   source.head(features, torch.zeros(1, 1, SMALL.latent_dim)).expand(-1, 4, -1, -1, -1))
+
+
+def test_baf_attending_once_matches_a_reference_on_the_weighted_mean():
+    torch.manual_seed(0)
+    module = BevAttentionFusion(hidden=5, kernel=3, per_candidate=False).double()
+    torch.nn.init.normal_(module.out.weight, std=0.3)
+    probs = torch.rand(2, 6, 3, 8, 9, dtype=torch.float64)
+    fused = module(probs)
+    for b in range(2):
+        scores = torch.stack([module.score(torch.cat([p.mean(dim=(1, 2)), p.amax(dim=(1, 2))])) for p in probs[b]])
+        g = scores.softmax(dim=0)
+        mean = sum(g[n] * probs[b, n] for n in range(6))
+        s = torch.relu(module.spatial(torch.stack([mean.mean(dim=0), mean.max(dim=0).values])[None]))[0]
+        expected = torch.logit(mean, eps=1e-6) + module.out(torch.cat([mean, s * mean])[None])[0]
+        torch.testing.assert_close(fused[b], expected)
+    # with every candidate valid, the masked path is the unmasked one
+    torch.testing.assert_close(module(probs, torch.ones(2, 6, 8, 9, dtype=torch.bool)), fused)
+
+
 # --- the encoder runs once per frame, whatever N is ----------------------------------------------
 
 @pytest.mark.parametrize("samples", [1, 30])
@@ -310,12 +391,15 @@ def test_per_frame_parts_run_once_whatever_n(samples):
 FIT = {"embed_dim": 32, "head_channels": 16, "kl_warmup_steps": 1000}
 FIT_TVB = dataclasses.replace(SMALL, decoder_channels=(16, 16), latent_channels=(16, 16, 16, 16), **FIT)
 FIT_CVT = dataclasses.replace(SMALL_CVT, decoder_channels=(16, 16, 16), latent_channels=(16, 16, 16), **FIT)
+FIT_CONFIGS = {"tvb": FIT_TVB, "cvt": FIT_CVT,
+               "tvb-per-cell": dataclasses.replace(FIT_TVB, latent_stride=1, baf_per_candidate=True)}
 
 
-@pytest.mark.parametrize("kind", ["tvb", "cvt"])
-def test_sixty_adam_steps_overfit_a_tiny_batch(kind):
+@pytest.mark.parametrize("name", list(FIT_CONFIGS))
+def test_sixty_adam_steps_overfit_a_tiny_batch(name):
+    kind = name.split("-")[0]
     torch.manual_seed(0)
-    model = build_model(kind, FIT_TVB if kind == "tvb" else FIT_CVT).train()
+    model = build_model(kind, FIT_CONFIGS[name]).train()
     batch = make_batch(batch=2, seed=5)
     g = torch.Generator().manual_seed(1)  # blobs of 4x4 cells, as fittable from an 8x8 query as from 4x4
     batch["bev"] = (torch.nn.functional.interpolate(torch.rand(2, 3, 8, 8, generator=g), size=(32, 32)) > 0.6).float()
@@ -366,7 +450,7 @@ def test_checkpoint_whose_config_does_not_fit_its_weights(tmp_path):
     data = torch.load(path, weights_only=True)
     data["config"]["head_channels"] = 4  # a valid config, but not these weights
     torch.save(data, path)
-    with pytest.raises(CheckpointError, match=r"head\.features\.weight"):
+    with pytest.raises(CheckpointError, match=r"head\.mean\.features\.weight"):
         load(path)
     data["config"]["head_channels"] = SMALL.head_channels
     data["config"]["flow_steps"] = 2

@@ -26,10 +26,15 @@ class BevAttentionFusion(nn.Module):
        average and max pooling, applied to the candidates: A = sum_n g_n S_n P_n.
     4. A final conv over [M, A] adds a correction to logit(M). It starts at zero, so an untrained
        BAF is exactly the g-weighted mean and learns the spatial part from there.
+
+    per_candidate False computes step 3 once, on the weighted mean: S = ReLU(conv([mean_c M,
+    max_c M])) and A = S M. Per candidate only the pooled descriptor and the weighted sum are
+    left, two cheap passes, where the per-candidate spatial conv costs as much as the rest of BAF.
     """
 
-    def __init__(self, hidden: int, kernel: int) -> None:
+    def __init__(self, hidden: int, kernel: int, per_candidate: bool = True) -> None:
         super().__init__()
+        self.per_candidate = per_candidate
         self.score = nn.Sequential(nn.Linear(2 * NUM_CLASSES, hidden), nn.ReLU(), nn.Linear(hidden, 1))
         self.spatial = nn.Conv2d(2, 1, kernel, padding=kernel // 2)
         self.out = nn.Conv2d(2 * NUM_CLASSES, NUM_CLASSES, kernel, padding=kernel // 2)
@@ -64,11 +69,19 @@ class BevAttentionFusion(nn.Module):
             max_desc = torch.where(torch.isfinite(max_desc), max_desc, 0.0)                 # an all-invalid candidate
             score = self.score(torch.cat([filled.sum(dim=(3, 4)) / count, max_desc], dim=-1)).squeeze(-1)
             g = torch.where(valid, score[..., None, None], -torch.inf).softmax(dim=1)[:, :, None]  # (B, N, 1, H, W)
-        pooled = torch.stack([filled.mean(dim=2), filled.amax(dim=2)], dim=2)              # (B, N, 2, H, W)
-        s = torch.relu(self.spatial(pooled.flatten(0, 1))).unflatten(0, probs.shape[:2])  # (B, N, 1, H, W)
-        weighted = g * filled
-        mean = weighted.sum(dim=1)
-        attended = (weighted * s).sum(dim=1)
+        if self.per_candidate:
+            pooled = torch.stack([filled.mean(dim=2), filled.amax(dim=2)], dim=2)          # (B, N, 2, H, W)
+            s = torch.relu(self.spatial(pooled.flatten(0, 1))).unflatten(0, probs.shape[:2])  # (B, N, 1, H, W)
+            weighted = g * filled
+            mean = weighted.sum(dim=1)
+            attended = (weighted * s).sum(dim=1)
+        else:
+            if valid is None:  # one weight per candidate: a batched matrix product, one pass over them
+                mean = torch.bmm(g.flatten(1)[:, None], probs.flatten(2)).view(probs.shape[:1] + probs.shape[2:])
+            else:
+                mean = (g * filled).sum(dim=1)                                              # (B, 3, H, W)
+            s = torch.relu(self.spatial(torch.stack([mean.mean(dim=1), mean.amax(dim=1)], dim=1)))
+            attended = s * mean
         return torch.logit(mean, eps=_EPS) + self.out(torch.cat([mean, attended], dim=1))
 
 

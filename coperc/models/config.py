@@ -71,6 +71,10 @@ class ModelConfig:
     flow_steps: int = 4            # K planar steps on the posterior sample, 0..8 (paper: 4; 0 = no flow)
     head_channels: int = 16        # width of the per-sample 1x1 head ("fcomb")
     head_layers: int = 1           # hidden 1x1 conv layers after the latent injection, before the logits
+    latent_stride: int = 1         # 1: the paper's head, z injected at every BEV cell (its per-sample
+                                   # cost is most of TVB's on a CPU); s > 1 (a power of two): mean logits
+                                   # on every cell once, plus z's residual on an s-times coarser grid
+                                   # upsampled bilinearly (head.py, CoarseLatentHead)
 
     # --- sampling and fusion --------------------------------------------------------------
     samples: int = 30              # N candidates at inference (paper: 30)
@@ -78,6 +82,8 @@ class ModelConfig:
     use_baf: bool = True           # False: the fused map is the plain mean of candidate probabilities
     baf_hidden: int = 16           # hidden width of BAF's per-candidate scoring MLP
     baf_kernel: int = 3            # kernel of BAF's spatial-attention conv and of its final conv
+    baf_per_candidate: bool = True  # True: BAF's spatial attention on every candidate (paper Eq. 13);
+                                   # False: once, on the weighted mean (cheap per candidate; baf.py)
 
     # --- losses (see losses.py) ------------------------------------------------------------
     l1: float = 1.0                # L_r: reconstruction of the target from the posterior sample
@@ -135,6 +141,9 @@ class ModelConfig:
             raise bad("flow_steps", "a value in [0, 8]")
         if self.head_layers < 0:
             raise bad("head_layers", "at least 0")
+        if not _is_power_of_two(self.latent_stride) or self.bev_height % self.latent_stride \
+                or self.bev_width % self.latent_stride:
+            raise bad("latent_stride", f"a power of two dividing the grid {self.bev_height}x{self.bev_width}")
         if self.baf_kernel < 1 or self.baf_kernel % 2 == 0:
             raise bad("baf_kernel", "an odd number >= 1")
         if len(self.pos_weight) != NUM_CLASSES:
@@ -173,11 +182,13 @@ class ModelConfig:
 
 # Named configurations. "tvb"/"cvt" are the CPU defaults, with the geometric prior: the backbone's
 # strides 4, 8 and 16 merged at stride 4, one projected cross-view layer; "tvb" decodes x with
-# CVT's decoder (with the paper's U-Net over the prior net its vehicles did not learn). The OPV2V ones follow the
-# paper (ResNet-34 layout, 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT).
+# CVT's decoder (with the paper's U-Net over the prior net its vehicles did not learn), and its latent
+# acts on the query grid with BAF attending once (on a CPU the paper's per-cell head and per-candidate
+# attention made N = 30 cost twice N = 1). The OPV2V ones follow the paper (ResNet-34 layout,
+# 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT; per-cell head, BAF per candidate).
 GEOMETRIC: dict[str, Any] = {"geometric_prior": True, "neck_strides": (4, 8, 16), "attend_strides": (4,)}
 PRESETS: dict[str, ModelConfig] = {
-    "tvb": ModelConfig(**GEOMETRIC, decoder_over_prior=False),
+    "tvb": ModelConfig(**GEOMETRIC, decoder_over_prior=False, latent_stride=4, baf_per_candidate=False),
     "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16), **GEOMETRIC),
     # the paper's plain recipe: CVT's dense attention, the camera geometry learned from data
     "tvb-dense": ModelConfig(),

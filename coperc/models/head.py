@@ -1,8 +1,9 @@
-"""Output heads: the latent-injection head of TVB ("fcomb") and the CVT baseline's plain head."""
+"""Output heads: TVB's latent-injection heads ("fcomb", per cell or coarse) and the CVT baseline's plain head."""
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from coperc.models.config import NUM_CLASSES
@@ -23,6 +24,9 @@ class LatentHead(nn.Module):
     frame) and its latent half (on constant channels a 1x1 conv is a per-sample bias, a linear
     map of z). That is the same function as the concatenation, but per sample only an add, a ReLU
     and `layers` + 1 small 1x1 convs run, batched over all N samples at once.
+
+    With latent_dim 0 it has no latent input: `forward(features)` is a deterministic per-cell MLP
+    (N = 1), the mean part of `CoarseLatentHead`.
     """
 
     chunk = 1024  # cells per pass of the per-sample part
@@ -30,27 +34,78 @@ class LatentHead(nn.Module):
     def __init__(self, in_channels: int, latent_dim: int, hidden: int, layers: int) -> None:
         super().__init__()
         self.features = nn.Linear(in_channels, hidden)
-        self.latent = nn.Linear(latent_dim, hidden, bias=False)
+        self.latent = nn.Linear(latent_dim, hidden, bias=False) if latent_dim else None
         self.hidden = nn.ModuleList(nn.Linear(hidden, hidden) for _ in range(layers))
         self.out = nn.Linear(hidden, NUM_CLASSES)
 
-    def forward(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W)."""
+    def forward(self, features: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
+        """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W); no z: N = 1."""
+        if (z is None) != (self.latent is None):
+            raise ValueError("LatentHead: z is needed exactly when the head has a latent input (latent_dim > 0)")
         b, _, height, width = features.shape
         # Cells are rows (B, P, hidden): each 1x1 conv is then one matrix product with the
         # hidden channels contiguous, and its bias and ReLU fuse into it or run in place, about
         # twice as fast on CPU as channel-first maps with their separate bias and ReLU passes.
-        f = self.features(features.flatten(2).transpose(1, 2))                 # (B, P, hidden), once
-        bias = self.latent(z)[:, :, None]                                   # (B, N, 1, hidden)
-        out = f.new_empty(b, z.shape[1], NUM_CLASSES, height * width)
+        f = self.features(features.flatten(2).transpose(1, 2))[:, None]        # (B, 1, P, hidden), once
+        bias = self.latent(z)[:, :, None] if z is not None else None        # (B, N, 1, hidden)
+        samples = z.shape[1] if z is not None else 1
+        out = f.new_empty(b, samples, NUM_CLASSES, height * width)
         # Cell chunks keep the (B, N, chunk, hidden) intermediates in cache: at N = 30 on a
         # 128x128 grid that is several times faster on CPU than one pass. Cells are independent.
         for start in range(0, height * width, self.chunk):
-            h = torch.relu_(f[:, None, start:start + self.chunk] + bias)     # (B, N, chunk, hidden)
+            cells = f[:, :, start:start + self.chunk]
+            h = torch.relu_(cells + bias) if bias is not None else torch.relu(cells)  # (B, N, chunk, hidden)
             for layer in self.hidden:
                 h = torch.relu_(layer(h))
             out[..., start:start + self.chunk] = self.out(h).transpose(-1, -2)
-        return out.view(b, z.shape[1], NUM_CLASSES, height, width)
+        return out.view(b, samples, NUM_CLASSES, height, width)
+
+
+def bilinear_matrix(size_in: int, factor: int) -> torch.Tensor:
+    """(size_in * factor, size_in) matrix U with U @ v = 1-D bilinear upsampling of v by `factor`,
+    the sampling of F.interpolate(mode="bilinear", align_corners=False): edge values repeat."""
+    src = ((torch.arange(size_in * factor, dtype=torch.float64) + 0.5) / factor - 0.5).clamp_min(0.0)
+    low = src.floor().long().clamp_max(size_in - 1)
+    high = (low + 1).clamp_max(size_in - 1)
+    frac = src - low
+    u = torch.zeros(size_in * factor, size_in, dtype=torch.float64)
+    rows = torch.arange(size_in * factor)
+    u.index_put_((rows, low), 1.0 - frac, accumulate=True)
+    u.index_put_((rows, high), frac, accumulate=True)
+    return u.float()
+
+
+class CoarseLatentHead(nn.Module):
+    """Mean logits on every cell once, plus a per-sample latent residual on a grid `stride` times coarser.
+
+    candidate n = mean(features) + upsample(residual(avgpool(features), z_n)). Both parts are
+    LatentHead MLPs; only the residual, on stride^2 times fewer cells, runs per sample, and its
+    upsampling (bilinear, as two small matrix products per map) is the only full-grid work per
+    sample. That keeps N = 30 candidates nearly as cheap as one on a CPU, where the per-cell
+    head costs as much as the rest of the model. The residual's last layer starts at zero, so a
+    fresh head gives identical candidates equal to its mean part (which `init_weights` fills from a
+    per-cell LatentHead's features, hidden and out layers).
+    """
+
+    def __init__(self, in_channels: int, latent_dim: int, hidden: int, layers: int, stride: int,
+                 grid_hw: tuple[int, int]) -> None:
+        super().__init__()
+        self.stride = stride
+        self.mean = LatentHead(in_channels, 0, hidden, layers)
+        self.residual = LatentHead(in_channels, latent_dim, hidden, layers)
+        nn.init.zeros_(self.residual.out.weight)
+        nn.init.zeros_(self.residual.out.bias)
+        height, width = grid_hw
+        # constants of the grid, not weights: kept out of the state dict
+        self.register_buffer("rows", bilinear_matrix(height // stride, stride), persistent=False)
+        self.register_buffer("cols", bilinear_matrix(width // stride, stride).T.contiguous(), persistent=False)
+
+    def forward(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
+        """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W)."""
+        coarse = F.avg_pool2d(features, self.stride)
+        residual = self.residual(coarse, z)                                  # (B, N, 3, h, w)
+        up = torch.matmul(self.rows, torch.matmul(residual, self.cols))     # (B, N, 3, H, W)
+        return up.add_(self.mean(features))
 
 
 class PlainHead(nn.Module):

@@ -16,7 +16,7 @@ from coperc.models.cflow import ConditionalPlanarFlow, LatentEncoder, gaussian_s
 from coperc.models.config import NUM_CLASSES, ModelConfig
 from coperc.models.decoder import BevDecoder
 from coperc.models.encoder import CrossViewEncoder
-from coperc.models.head import LatentHead
+from coperc.models.head import CoarseLatentHead, LatentHead
 from coperc.models.losses import add_image_losses, tvb_losses
 
 
@@ -45,7 +45,7 @@ class TVB(nn.Module):
 
     def __init__(self, config: ModelConfig, encoder: CrossViewEncoder, prior: LatentEncoder,
                  posterior: LatentEncoder, flow: ConditionalPlanarFlow, decoder: BevDecoder,
-                 head: LatentHead, fusion: nn.Module) -> None:
+                 head: LatentHead | CoarseLatentHead, fusion: nn.Module) -> None:
         super().__init__()
         self.config = config
         self.encoder, self.prior, self.posterior, self.flow = encoder, prior, posterior, flow
@@ -65,8 +65,12 @@ class TVB(nn.Module):
                    LatentEncoder(posterior_in, chans, cfg.latent_dim),
                    ConditionalPlanarFlow(cfg.latent_dim, cfg.flow_steps, dim),
                    decoder,
-                   LatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers),
-                   BevAttentionFusion(cfg.baf_hidden, cfg.baf_kernel) if cfg.use_baf else CandidateMean())
+                   (LatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers)
+                    if cfg.latent_stride == 1 else
+                    CoarseLatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers,
+                                     cfg.latent_stride, (cfg.bev_height, cfg.bev_width))),
+                   (BevAttentionFusion(cfg.baf_hidden, cfg.baf_kernel, cfg.baf_per_candidate) if cfg.use_baf
+                    else CandidateMean()))
 
     def forward(self, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
                 generator: torch.Generator | None = None) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
