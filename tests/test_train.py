@@ -134,3 +134,25 @@ def test_encoder_from_a_cvt_starts_the_tvb_encoder_with_its_query_resampled(tiny
                                                               heads=tvb_config.heads), None)
     with pytest.raises(TrainConfigError, match="encoder_from: .*cvt.pt: its encoder does not fit"):
         init_encoder(wider, tmp_path / "cvt.pt")
+
+
+def test_a_frozen_encoder_run_writes_a_whole_tvb_that_stands_alone(tiny_data, tiny_model, tmp_path):
+    import torch
+
+    from coperc.models import checkpoint
+
+    first = tmp_path / "first"
+    assert main(["train", "--config", str(_config(tmp_path, tiny_model, steps=1, val_every=1)), "--data",
+                 str(tiny_data), "--out", str(first)]) == 0
+    start = tmp_path / "start.pt"
+    (first / "best.pt").rename(start)
+    out = tmp_path / "frozen"
+    config = _config(tmp_path, tiny_model, steps=2, init_from=str(start), freeze=["encoder"])
+    assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out)]) == 0
+    stored = torch.load(out / "best.pt", weights_only=True)
+    assert "base" not in stored["extra"] and any(k.startswith("encoder.") for k in stored["state_dict"])
+    start.unlink()                                  # it needs nothing of the file it started from
+    trained = load(out / "best.pt").model
+    assert trained.kind == "tvb"
+    assert all(torch.equal(a, b) for a, b in zip(trained.encoder.state_dict().values(),
+                                                   checkpoint.load(first / "last.pt").model.encoder.state_dict().values()))
