@@ -234,7 +234,7 @@ def test_checkpoint_over_a_base_stores_only_what_changed(tmp_path):
     save(base, tvb, tvb.config)
     model = _coop("attfuse", tvb)
     with torch.no_grad():
-        model.base.head.out.weight.add_(0.5)          # a trained (not frozen) part changes
+        model.base.head.residual.out.weight.add_(0.5)  # a trained (not frozen) part changes
     path = tmp_path / "run" / "best.pt"
     save(path, model, model.config, frozen_from=base, frozen=["encoder", "prior"])
     stored = torch.load(path, weights_only=True)

@@ -262,6 +262,9 @@ def test_spread_is_the_population_std_of_the_candidates():
     probs = torch.rand(2, 7, 3, 5, 6, dtype=torch.float64)
     torch.testing.assert_close(spread(probs), probs.std(dim=1, correction=0))
     assert torch.equal(spread(probs[:, :1]), torch.zeros(2, 3, 5, 6, dtype=torch.float64))
+    # candidates that agree spread by exactly 0 (no cancellation noise), whatever their order
+    same = torch.rand(1, 1, 3, 64, 64).expand(1, 30, -1, -1, -1)
+    assert torch.equal(spread(same), torch.zeros(1, 3, 64, 64))
 
 
 def test_baf_matches_a_candidate_by_candidate_reference():

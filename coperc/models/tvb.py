@@ -23,16 +23,21 @@ from coperc.models.losses import add_image_losses, tvb_losses
 def spread(probs: torch.Tensor) -> torch.Tensor:
     """Per-cell, per-class standard deviation of the candidates' probabilities, (B, N, 3, H, W) -> (B, 3, H, W).
 
-    Written as sqrt(E[p^2] - E[p]^2), with both sums accumulated one candidate at a time: each
-    candidate is read from memory once, while it is in cache for both, and no (N, 3, H, W)
-    temporary is made (a norm over the sample axis is ten times slower on CPU, torch.var_mean
-    twenty times).
+    Written as sqrt(E[d^2] - E[d]^2) of the differences d to the first candidate, with both sums
+    accumulated one candidate at a time: each candidate is read from memory once, while it is in
+    cache for both, and no (N, 3, H, W) temporary is made (a norm over the sample axis is ten
+    times slower on CPU, torch.var_mean twenty times). The shift keeps the difference of the two
+    sums from cancelling: candidates that agree give exactly 0, not float noise of about 1e-4.
     """
     stack = probs.flatten(2)                                          # (B, N, 3HW)
-    total, total_sq = torch.zeros_like(stack[:, 0]), torch.zeros_like(stack[:, 0])
-    for n in range(stack.shape[1]):
-        total.add_(stack[:, n])
-        total_sq.addcmul_(stack[:, n], stack[:, n])
+    first = stack[:, 0]
+    total, total_sq = torch.zeros_like(first), torch.zeros_like(first)
+    # without autograd, one buffer serves every difference (a fresh tensor each costs twice the time)
+    buffer = None if torch.is_grad_enabled() and probs.requires_grad else torch.empty_like(first)
+    for n in range(1, stack.shape[1]):
+        diff = stack[:, n] - first if buffer is None else torch.sub(stack[:, n], first, out=buffer)
+        total.add_(diff)
+        total_sq.addcmul_(diff, diff)
     n = stack.shape[1]
     variance = total_sq / n - (total / n).square()
     return variance.clamp_min(0.0).sqrt().view(probs.shape[:1] + probs.shape[2:])
