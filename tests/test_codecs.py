@@ -256,3 +256,22 @@ def test_budget_reduces_candidates_before_going_sparse():
     assert d.codec.sparse and d.shape == (1, 3, 16, 16) and d.wire_bytes <= budget
     nothing = choose_representation(x, PayloadKind.CANDIDATES, HEADER_SIZE - 1)
     assert not nothing.sent and "header" in nothing.reason
+
+
+def test_float16_is_ieee_round_to_nearest_even():
+    """float16 bodies hold the IEEE half of each value (subnormals, signed zeros, the top of the
+    range), as numpy's reference conversion gives it, and decode to its exact float32 value."""
+    rng = np.random.default_rng(3)
+    special = np.array([0.0, -0.0, 1.0, -2.5, 65504.0, 65519.99, -65519.99, 2.0**-24, 2.0**-25,
+                        2.0**-25 * 1.0001, 3 * 2.0**-26, 6.1e-5, 6.0e-5, 1e-8, -1e-6], np.float32)
+    values = np.concatenate([special, rng.normal(size=5000).astype(np.float32),
+                             (10.0 ** rng.uniform(-9, 4.8, 20000) * rng.choice([-1, 1], 20000)).astype(np.float32)])
+    body = encode(values, CodecSpec(V.FLOAT16))
+    reference = values.astype("<f2")
+    assert body == reference.tobytes()
+    decoded = decode(body, CodecSpec(V.FLOAT16), values.shape)
+    assert decoded.dtype == np.float32
+    assert np.array_equal(decoded, reference.astype(np.float32))
+    assert np.array_equal(np.signbit(decoded), np.signbit(reference))
+    with pytest.raises(CodecError, match="65504"):
+        encode(np.array([65520.0], np.float32), CodecSpec(V.FLOAT16))

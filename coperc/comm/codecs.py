@@ -156,13 +156,38 @@ def _scales(groups: np.ndarray, levels: int) -> tuple[np.ndarray, np.ndarray]:
     return lo, ((hi.astype(np.float64) - lo) / levels).astype(np.float32)
 
 
+def _to_float16(x: np.ndarray) -> np.ndarray:
+    """float32 to little-endian float16, rounded to nearest even (IEEE), as numpy's astype does.
+
+    numpy takes a slow path for every value that becomes a float16 subnormal, and probabilities
+    near 0 (most of a confidence map) do: 30 candidate maps took 113 ms where torch's conversion,
+    which gives the same bits, takes 1 ms. torch is imported here, not at the top, because the
+    world process uses this module without loading torch.
+    """
+    import torch
+
+    x = np.ascontiguousarray(x, dtype=np.float32)
+    if not x.flags.writeable:   # torch.from_numpy warns on read-only arrays
+        x = x.copy()
+    return torch.from_numpy(x).to(torch.float16).numpy().astype("<f2", copy=False)
+
+
+def _from_float16(half: np.ndarray) -> np.ndarray:
+    """float16 to float32 (exact); torch's conversion, 3x faster than numpy's on subnormals."""
+    import torch
+
+    half = np.ascontiguousarray(half, dtype="=f2")
+    if not half.flags.writeable:
+        half = half.copy()
+    return torch.from_numpy(half).float().numpy()
+
+
 def _encode_values(x2d: np.ndarray, value: ValueCodec) -> bytes:
     """Encode a float32 (maps, n) array with a value codec."""
     if value is ValueCodec.FLOAT32:
         return x2d.astype("<f4", copy=False).tobytes()
     if value is ValueCodec.FLOAT16:
-        with np.errstate(over="ignore"):  # overflow is reported below, as an error
-            half = x2d.astype("<f2")
+        half = _to_float16(x2d)   # overflow becomes inf, reported below as an error
         if not np.isfinite(half).all():
             raise CodecError(f"float16 cannot hold values beyond +-{_FLOAT16_MAX:g}")
         return half.tobytes()
@@ -188,7 +213,7 @@ def _decode_values(buf: memoryview, value: ValueCodec, maps: int, n: int) -> np.
     if value is ValueCodec.FLOAT32:
         return np.frombuffer(buf, "<f4").astype(np.float32).reshape(maps, n)
     if value is ValueCodec.FLOAT16:
-        return np.frombuffer(buf, "<f2").astype(np.float32).reshape(maps, n)
+        return _from_float16(np.frombuffer(buf, "<f2")).reshape(maps, n)
     levels = _LEVELS[value]
     groups = maps if value in _PER_CHANNEL else 1
     side = np.frombuffer(buf, "<f4", count=2 * groups).reshape(groups, 2).astype(np.float64)
