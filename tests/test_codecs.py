@@ -258,6 +258,54 @@ def test_budget_reduces_candidates_before_going_sparse():
     assert not nothing.sent and "header" in nothing.reason
 
 
+def _reference_sparse(x, kind, budget, score, ladder):
+    """The sparse choice written plainly: every codec in ladder order, each with its full binary
+    search over the number of distinct scores sent; the most cells wins, ties to the earlier codec."""
+    body_budget = budget - HEADER_SIZE
+    levels = np.unique(score)[::-1]
+    best = None
+    for spec in ladder:
+        def fits(j):
+            t = float(levels[j]) if j < levels.size else -math.inf
+            body = encode(x, spec, threshold=t, score=score)
+            return (t, body) if len(body) <= body_budget else None
+        found = fits(1)
+        if found is None:
+            continue
+        lo, hi = 1, levels.size
+        while lo < hi:
+            mid = (lo + hi + 1) // 2
+            if (hit := fits(mid)) is None:
+                hi = mid - 1
+            else:
+                lo, found = mid, hit
+        cells = int((score > found[0]).sum())
+        if best is None or cells > best[2]:
+            best = spec, found[0], cells, found[1]
+    return best
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sparse_choice_equals_every_codec_searched_in_full(seed):
+    """The budget stops a finer codec's search once it cannot beat a coarser one's: same choice."""
+    rng = np.random.default_rng(seed)
+    x = features(rng, (12, 16, 16))
+    if seed % 2:   # few distinct values: runs that deflate well, sizes far from monotone
+        x = np.round(x / 8) * 8
+    score = np.abs(x).max(axis=0)
+    ladder = [s for s in DEFAULT_LADDER if s.sparse]
+    seen = set()
+    for budget in np.unique(np.geomspace(HEADER_SIZE + 20, 3000, 30).astype(int)):
+        d = choose_representation(x, PayloadKind.FEATURES, int(budget), ladder, score=score)
+        ref = _reference_sparse(x, PayloadKind.FEATURES, int(budget), score, ladder)
+        if ref is None:
+            assert not d.sent
+            continue
+        assert (d.codec, d.threshold, d.cells, d.body) == ref, budget
+        seen.add(d.codec)
+    assert len(seen) >= 2   # the budgets reached more than one winner
+
+
 def test_float16_is_ieee_round_to_nearest_even():
     """float16 bodies hold the IEEE half of each value (subnormals, signed zeros, the top of the
     range), as numpy's reference conversion gives it, and decode to its exact float32 value."""

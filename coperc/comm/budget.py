@@ -126,37 +126,43 @@ def _first_dense(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | 
 
 def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | None,
                  score: np.ndarray, fill: float, memo: EncodingMemo) -> tuple[CodecSpec, float, int, bytes] | None:
-    """The sparse codec and threshold sending the most cells within the budget."""
+    """The sparse codec and threshold sending the most cells within the budget (ties: the earlier codec)."""
     levels = np.unique(score)[::-1]  # distinct scores, highest first
     flat = score.reshape(-1)
 
     def threshold(j: int) -> float:
-        # The j highest distinct scores are sent; -inf sends every cell.
+        # The j highest distinct scores are sent; -inf sends every cell. More j, strictly more cells.
         return float(levels[j]) if j < levels.size else -math.inf
 
-    best = None
-    for spec in ladder:
-        if body_budget is None:
-            found = levels.size, memo.within(x, spec, None, threshold=-math.inf, score=score, fill=fill)
-        else:
-            body = memo.within(x, spec, body_budget, threshold=threshold(1), score=score, fill=fill)
+    if body_budget is None:   # every codec sends every cell: the first wins the tie
+        spec = ladder[0]
+        return spec, -math.inf, flat.size, memo.within(x, spec, None, threshold=-math.inf, score=score, fill=fill)
+    best = None   # (j, spec, body) of the winner so far
+    # Coarser codecs fit more cells, so the search goes from the last codec to the first: the
+    # later searches need only run until they can no longer reach the winner's j (each codec
+    # visited is earlier in the ladder than the winner, so reaching it is enough to win the tie).
+    # Which codec wins and with what does not depend on that order.
+    for spec in reversed(ladder):
+        body = memo.within(x, spec, body_budget, threshold=threshold(1), score=score, fill=fill)
+        if body is None:
+            continue
+        # Binary search on the number of distinct scores sent; only sizes actually
+        # measured are accepted, so the result fits even where deflate is not monotone.
+        lo, hi, found = 1, levels.size, (1, body)
+        while lo < hi and (best is None or hi >= best[0]):
+            mid = (lo + hi + 1) // 2
+            body = memo.within(x, spec, body_budget, threshold=threshold(mid), score=score, fill=fill)
             if body is None:
-                continue
-            # Binary search on the number of distinct scores sent; only sizes actually
-            # measured are accepted, so the result fits even where deflate is not monotone.
-            lo, hi, found = 1, levels.size, (1, body)
-            while lo < hi:
-                mid = (lo + hi + 1) // 2
-                body = memo.within(x, spec, body_budget, threshold=threshold(mid), score=score, fill=fill)
-                if body is None:
-                    hi = mid - 1
-                else:
-                    lo, found = mid, (mid, body)
-        t = threshold(found[0])
-        cells = int(np.count_nonzero(flat > t))
-        if best is None or cells > best[2]:
-            best = spec, t, cells, found[1]
-    return best
+                hi = mid - 1
+            else:
+                lo, found = mid, (mid, body)
+        if best is None or found[0] >= best[0]:   # then the search ran to its end
+            best = found[0], spec, found[1]
+    if best is None:
+        return None
+    j, spec, body = best
+    t = threshold(j)
+    return spec, t, int(np.count_nonzero(flat > t)), body
 
 
 def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: int | None,
