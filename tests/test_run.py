@@ -26,13 +26,17 @@ from coperc.comm import keys
 from coperc.comm.bus import Bus
 from coperc.comm.bus_config import BusConfig, free_port
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
-from coperc.comm.wire import PayloadKind, encode_message
+from coperc.comm.keys import OWN_LEVEL
+from coperc.comm.wire import PayloadKind, decode_message, encode_message
 from coperc.config import FEATURE_LEVEL, load_scenario
+from coperc.eval.metrics import confusion
 from coperc.models.checkpoint import CheckpointError, build_model, load, save
 from coperc.models.coop import CooperativeTVB
 from coperc.models.config import PRESETS
-from coperc.runtime.run import RESOLVED_SCENARIO, RunError, run, write_resolved_scenario
+from coperc.runtime.ego import EgoNode
+from coperc.runtime.run import RESOLVED_SCENARIO, RunError, build_run_strategies, run, write_resolved_scenario
 from coperc.runtime.sweep import LinkSweep
+from coperc.runtime.vehicle import VehicleNode
 from coperc.sim.state import StateError, decode_frame, encode_frame
 from coperc.sim.world import World
 
@@ -148,6 +152,35 @@ def test_run_is_deterministic_and_writes_the_report(tmp_path):
         assert by[("bw=inf", name)]["delivered"] == by[("bw=inf", "mean")]["delivered"] > 0
     assert by[("bw=inf", "mean")]["payload"] == "confidence" and by[("bw=inf", "ego")]["payload"] is None
     assert "| features |" in report.read_text()
+
+
+def test_the_ego_scores_every_setting_as_if_it_scored_each_alone(tmp_path):
+    """Settings that deliver a strategy the same payloads share one fused map and one scoring:
+    each (setting, strategy) still adds exactly the counts of its own map against the target."""
+    scn = load_scenario(tiny_scenario(tmp_path, cavs=3))
+    checkpoint = load(scn.model.checkpoint)
+    world = World(scn)
+    ego_slot = scn.cavs.ego
+    vehicles = [VehicleNode(scn, checkpoint, "t", slot, send_own=slot == ego_slot, send_levels=slot != ego_slot)
+                for slot in range(scn.cavs.count)]
+    ego = EgoNode(scn, build_run_strategies(scn, checkpoint.model), LinkSweep.of(scn))
+    for index in range(3):
+        frame = world.step()
+        received, own = {}, {}
+        for vehicle in vehicles:
+            out = vehicle.step(frame)
+            messages = {f"{level}/{kind.name.lower()}": decode_message(data, expected_run="t", max_body_bytes=1 << 24)
+                        for kind, level, data in out.messages}
+            if vehicle.slot == ego_slot:
+                own = messages
+            else:
+                received[out.cav_id] = messages
+        target, fused = ego.step(frame, frame.cav_ids[ego_slot], own[f"{OWN_LEVEL}/candidates"].array,
+                                 own[f"{OWN_LEVEL}/confidence"].array, received, own[f"{OWN_LEVEL}/features"].array)
+        for (setting, name), score in ego.scores.items():
+            assert len(score.frame_counts) == index + 1
+            assert np.array_equal(score.frame_counts[-1], confusion(fused[setting][name], target)), (setting, name)
+    assert sum(ego.fuse_calls.values()) < 3 * len(ego.settings) * len(ego.strategies)   # some were shared
 
 
 def test_every_cav_as_ego_in_turn_pools_both_egos(tmp_path):

@@ -129,6 +129,7 @@ class EgoNode:
         digests: dict[int, bytes] = {}   # id(message) -> _digest: each message is hashed once
         out: dict[str, dict[str, np.ndarray]] = {}
         fused_by_inputs: dict[tuple, np.ndarray] = {}
+        counts_by_inputs: dict[tuple, np.ndarray] = {}   # every accumulator has the same threshold
         fuse_s = 0.0
         for setting in self.settings:
             arrived_by_kind: dict[str, list] = {}
@@ -155,7 +156,7 @@ class EgoNode:
             out[setting.id] = {}
             for strategy in self.strategies:
                 # Settings that deliver a strategy the same payloads (e.g. every lossless, on-time
-                # link) fuse it once; a strategy depends on its own payload kind only.
+                # link) fuse it once, and score it once; a strategy depends on its own payload kind only.
                 signature = (strategy.name, tuple(sorted(used[self._payload_of(strategy)])))
                 if signature not in fused_by_inputs:
                     started = time.perf_counter()
@@ -163,8 +164,10 @@ class EgoNode:
                     self.fuse_ms[strategy.name] += 1e3 * (time.perf_counter() - started)
                     self.fuse_calls[strategy.name] += 1
                 out[setting.id][strategy.name] = fused_by_inputs[signature]
-            for name, fused in out[setting.id].items():
-                self.scores[(setting.id, name)].add(fused, target)
+                score = self.scores[(setting.id, strategy.name)]
+                if signature not in counts_by_inputs:
+                    counts_by_inputs[signature] = score.measure(fused_by_inputs[signature], target)
+                score.add_counts(counts_by_inputs[signature])
             fuse_s += time.perf_counter() - t1
         self.timing_ms["fuse_ms"] += 1e3 * fuse_s
         self.timing_ms["score_ms"] += 1e3 * (time.perf_counter() - t0 - fuse_s)
