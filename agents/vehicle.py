@@ -50,6 +50,7 @@ def _ended(items: list, frames: int, done: int, dropped: Counter) -> bool:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    protocol.lower_priority(protocol.VEHICLE_NICENESS)
     protocol.stop_on_signals()
     protocol.set_up_model_process(args.threads)
     scn = load_scenario(args.scenario)

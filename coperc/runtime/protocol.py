@@ -15,6 +15,7 @@ import math
 import re
 from collections.abc import Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 from coperc.comm.auth import secret_from_env
@@ -224,6 +225,42 @@ def set_up_model_process(threads: int) -> None:
 
     torch.set_num_threads(max(1, threads))
     keep_freed_memory()
+
+
+VEHICLE_NICENESS = 10
+"""How much lower than the ego's the vehicles' CPU priority is. The ego fuses and scores every
+frame in one thread, the one stage that cannot spread over the cores. At equal priority it got
+a fifth of the machine while four vehicles were busy, and then the vehicles waited for it with a
+core idle. At niceness 10 a vehicle weighs a tenth of the ego in Linux's scheduler, so the ego
+runs whenever it has work and the vehicles fill the rest. Results do not depend on it: the links
+run on simulated time."""
+
+
+def lower_priority(niceness: int) -> None:
+    """Lower this process's CPU priority by `niceness`, as far as the OS lets it (best effort).
+
+    On Linux a thread's nice value is its own (libraries start threads at import), so every
+    thread is lowered; and where the kernel groups processes by session (autogroup, the default
+    on desktops and many servers), nice values weigh only within a session, and every agent has
+    its own, so the session's group is lowered too.
+    """
+    import os
+
+    tasks, autogroup = Path("/proc/self/task"), Path("/proc/self/autogroup")
+    if not tasks.is_dir():   # not Linux: the process-wide call
+        os.nice(niceness)
+        return
+    for tid in tasks.iterdir():
+        try:
+            current = os.getpriority(os.PRIO_PROCESS, int(tid.name))
+            os.setpriority(os.PRIO_PROCESS, int(tid.name), min(19, current + niceness))
+        except (ProcessLookupError, PermissionError):   # a thread that ended meanwhile
+            continue
+    try:
+        current = int(autogroup.read_text().split("nice")[1])   # "/autogroup-25 nice 0"
+        autogroup.write_text(str(min(19, current + niceness)))
+    except (OSError, IndexError, ValueError):   # no autogroup here, or not allowed
+        pass
 
 
 class Stopped(Exception):
