@@ -33,7 +33,7 @@ from coperc.eval.metrics import confusion
 from coperc.models.checkpoint import CheckpointError, build_model, load, save
 from coperc.models.coop import CooperativeTVB
 from coperc.models.config import PRESETS
-from coperc.runtime.ego import EgoNode
+from coperc.runtime.ego import EgoNode, _SamePayloads
 from coperc.runtime.run import RESOLVED_SCENARIO, RunError, build_run_strategies, run, write_resolved_scenario
 from coperc.runtime.sweep import LinkSweep
 from coperc.runtime.vehicle import VehicleNode
@@ -152,6 +152,21 @@ def test_run_is_deterministic_and_writes_the_report(tmp_path):
         assert by[("bw=inf", name)]["delivered"] == by[("bw=inf", "mean")]["delivered"] > 0
     assert by[("bw=inf", "mean")]["payload"] == "confidence" and by[("bw=inf", "ego")]["payload"] is None
     assert "| features |" in report.read_text()
+
+
+def test_payloads_are_named_alike_exactly_when_their_bits_are_equal():
+    same = _SamePayloads()
+    a = np.arange(12, dtype=np.float32).reshape(3, 4)
+    first = same.name(("features", 1, 0.1), a)
+    assert same.name(("features", 1, 0.1), a.copy()) == first                       # equal bits, another array
+    assert same.name(("features", 1, 0.1), a.reshape(4, 3).copy()) != first        # same values, other shape
+    signed_zero = a.copy()
+    signed_zero[0, 0] = -0.0                                                         # equal as floats, not as bits
+    assert same.name(("features", 1, 0.1), signed_zero) not in (first, same.name(("features", 1, 0.1), a))
+    candidates = np.zeros((2, 3, 4), np.float32)
+    assert same.name(("candidates", 1, 0.1), candidates) != same.name(("candidates", 1, 0.1), candidates[:1].copy())
+    assert same.name(("candidates", 1, 0.1), candidates[:1].copy()) == same.name(("candidates", 1, 0.1),
+                                                                                 np.zeros((1, 3, 4), np.float32))
 
 
 def test_the_ego_scores_every_setting_as_if_it_scored_each_alone(tmp_path):

@@ -17,7 +17,6 @@ arrived of the features.
 
 from __future__ import annotations
 
-import hashlib
 import math
 import time
 from collections import Counter
@@ -42,9 +41,25 @@ from coperc.sim.world import WorldFrame
 MAX_AGE_S = 1.0  # older messages are not fused: a second-old map is more wrong than useful
 
 
-def _digest(array: np.ndarray) -> bytes:
-    """A short hash of an array's values (with its shape), to recognise the same payload."""
-    return hashlib.blake2b(np.ascontiguousarray(array).tobytes() + str(array.shape).encode(), digest_size=16).digest()
+class _SamePayloads:
+    """Names the payloads of one frame by content: two arrays of one group (a sender's payload
+    kind at one capture time) get the same name exactly when their shapes, dtypes and bits are
+    equal. Comparing bits with the few others of a group costs less than hashing every array.
+    """
+
+    def __init__(self) -> None:
+        self._seen: dict[tuple, list[np.ndarray]] = {}
+
+    def name(self, group: tuple, array: np.ndarray) -> tuple:
+        """A hashable name of `array` within `group`."""
+        bits = np.ascontiguousarray(array).reshape(-1).view(f"u{array.itemsize}")
+        kind = (array.shape, array.dtype.str)
+        seen = self._seen.setdefault((group, kind), [])
+        for number, other in enumerate(seen):
+            if np.array_equal(other, bits):
+                return kind, number
+        seen.append(bits)
+        return kind, len(seen) - 1
 
 
 @dataclass
@@ -126,7 +141,8 @@ class EgoNode:
         deadline = frame.time + self.dt
         world_to_ego = invert(ego_pose)
         placed: dict[tuple, AgentMaps | AgentFeatures] = {}
-        digests: dict[int, bytes] = {}   # id(message) -> _digest: each message is hashed once
+        same = _SamePayloads()
+        names: dict[int, tuple] = {}   # id(message) -> its name by content: each message is compared once
         out: dict[str, dict[str, np.ndarray]] = {}
         fused_by_inputs: dict[tuple, np.ndarray] = {}
         counts_by_inputs: dict[tuple, np.ndarray] = {}   # every accumulator has the same threshold
@@ -141,9 +157,9 @@ class EgoNode:
                     # Keyed by content: lossless codecs at several levels (float32, float32+zlib)
                     # decode to the same array, and those settings then fuse once.
                     msg = newest.message
-                    if id(msg) not in digests:
-                        digests[id(msg)] = _digest(msg.array)
-                    key = (kind, sender, msg.capture_time, newest.pose, digests[id(msg)])
+                    if id(msg) not in names:
+                        names[id(msg)] = same.name((kind, sender, msg.capture_time), msg.array)
+                    key = (kind, sender, msg.capture_time, newest.pose, names[id(msg)])
                     if key not in placed:
                         array, pose = torch.from_numpy(newest.message.array), pose_matrix(*newest.pose)
                         placed[key] = (AgentFeatures(array, world_to_ego @ pose) if kind == "features"
