@@ -194,9 +194,13 @@ def _encode_values(x2d: np.ndarray, value: ValueCodec) -> bytes:
     levels = _LEVELS[value]
     groups = x2d if value in _PER_CHANNEL else x2d.reshape(1, -1)
     lo, scale = _scales(groups, levels)
-    scaled = np.divide(groups - lo[:, None].astype(np.float64), scale[:, None],
-                       out=np.zeros(groups.shape, np.float64), where=scale[:, None] > 0)
-    q = np.clip(np.rint(scaled), 0, levels).astype(np.uint8).reshape(-1)
+    # In float64, in place (a sparse search quantises many cell sets). A map whose scale is 0
+    # has all its values within 15 * 2^-149 of its min, so x - min rounds to level 0 over 1 too.
+    scaled = np.subtract(groups, lo[:, None], dtype=np.float64)
+    scaled /= np.where(scale > 0, scale, np.float32(1))[:, None]
+    np.rint(scaled, out=scaled)
+    np.clip(scaled, 0, levels, out=scaled)
+    q = scaled.astype(np.uint8).reshape(-1)
     side = np.stack([lo, scale], axis=1).astype("<f4").tobytes()
     if levels == 15:
         if q.size % 2:
@@ -275,7 +279,7 @@ def _encode_sparse(x: np.ndarray, value: ValueCodec, threshold: float, score: np
     else:
         index = idx.astype("<u2" if fmt == _IDX_U16 else "<u4").tobytes()
     head = _SPARSE_HEAD.pack(k, fmt, fill)
-    return head + index + _encode_values(np.ascontiguousarray(flat[:, idx]), value)
+    return head + index + _encode_values(np.take(flat, idx, axis=1), value)   # take: 3x faster than flat[:, idx]
 
 
 def _decode_sparse(buf: memoryview, value: ValueCodec, shape: tuple[int, ...]) -> np.ndarray:
