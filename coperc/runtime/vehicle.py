@@ -69,9 +69,11 @@ class VehicleNode:
         return frame.cav_ids[self.slot] if self.slot < len(frame.cav_ids) else None
 
     @torch.inference_mode()
-    def perceive(self, frame: WorldFrame, cav: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, float]]:
+    def perceive(self, frame: WorldFrame, cav: int
+                 ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, dict[str, float]]:
         """Candidate probabilities (N, 3, H, W), fused probabilities (3, H, W) and BEV features
-        (C, h, w), float32, + timing."""
+        (C, h, w), float32, + timing. The candidates are None when this vehicle sends none (a peer
+        sending confidence maps): their sigmoid alone costs 3 ms a frame."""
         t0 = time.perf_counter()
         views = self.renderer.render(frame, cav)
         t1 = time.perf_counter()
@@ -80,7 +82,8 @@ class VehicleNode:
         generator = torch.Generator().manual_seed(self.sweep.latent_seed(frame.index, cav))
         features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
         out = self.model.decode(features, {}, samples=self.samples, generator=generator, uncertainty=False)
-        candidates = torch.sigmoid(out["candidates"][0]).numpy()
+        sends_candidates = self.send_own or (self.send_levels and self.kind == PayloadKind.CANDIDATES)
+        candidates = torch.sigmoid(out["candidates"][0]).numpy() if sends_candidates else None
         fused = torch.sigmoid(out["fused"][0]).numpy()
         t2 = time.perf_counter()
         return candidates, fused, features[0].numpy(), {"render_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)}
