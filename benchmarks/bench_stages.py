@@ -1,6 +1,6 @@
 """What each stage of `coperc run` costs a core: milliseconds per frame, one thread, nothing beside it.
 
-    python benchmarks/bench_stages.py [SCENARIO] [--frames N] [--warmup N] [--json FILE]
+    python benchmarks/bench_stages.py [SCENARIO] [--frames N] [--warmup N] [--copies N] [--json FILE]
 
 The world, every CAV's `VehicleNode` and the ego's `EgoNode` run in this one process, one after
 the other, on the scenario's frames, with the messages going through the wire format (encoded by
@@ -9,12 +9,20 @@ what the stage costs on its own. Set beside `bench_run.py`'s in-run figures, the
 six processes sharing the machine add. The sum over every stage of a frame, divided by the
 cores, is the least wall time a frame can take when the processes keep every core busy.
 Signing and checking messages (the bus's authentication) and the bus itself are not included.
+
+That least time assumes the cores add up, and they need not: cores that share a memory bus slow
+each other down on this memory-heavy work. `--copies 2` runs two copies at once and reports what
+each frame cost them and the frames/s the machine really gives this work (copies x 1000 / the
+copies' mean ms per frame).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import subprocess
+import sys
+import tempfile
 import time
 from collections import Counter
 from pathlib import Path
@@ -41,8 +49,13 @@ def main() -> None:
                         default=str(Path(__file__).parents[1] / "scenarios" / "intersection.yaml"))
     parser.add_argument("--frames", type=int, default=20, help="frames measured (default 20)")
     parser.add_argument("--warmup", type=int, default=3, help="frames run first and not measured (default 3)")
+    parser.add_argument("--copies", type=int, default=1,
+                        help="run this many copies at once, to measure what the cores give together (default 1)")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args()
+    if args.copies > 1:
+        run_copies(args)
+        return
     torch.set_num_threads(1)
 
     scn = load_scenario(args.scenario)
@@ -108,6 +121,26 @@ def main() -> None:
           + ", ".join(f"{k} {v['ms']:.0f} ({v['calls']:.1f})" for k, v in by_strategy.items()))
     print(f"CPU per frame {cpu_ms:.0f} ms: at best {result['fastest_frames_per_s']['2_cores']:.2f} frames/s on "
           f"2 cores kept busy")
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+def run_copies(args: argparse.Namespace) -> None:
+    """Start `args.copies` copies of this benchmark together and report their CPU per frame."""
+    with tempfile.TemporaryDirectory() as tmp:
+        outs = [Path(tmp) / f"copy{k}.json" for k in range(args.copies)]
+        procs = [subprocess.Popen([sys.executable, __file__, args.scenario, "--frames", str(args.frames),
+                                   "--warmup", str(args.warmup), "--json", str(out)], stdout=subprocess.DEVNULL)
+                 for out in outs]
+        if any(proc.wait() != 0 for proc in procs):
+            raise SystemExit("bench_stages: a copy failed")
+        copies = [json.loads(out.read_text()) for out in outs]
+    per_copy = [c["cpu_ms_per_frame"] for c in copies]
+    mean = sum(per_copy) / len(per_copy)
+    result = {"copies": args.copies, "cpu_ms_per_frame_per_copy": per_copy,
+              "frames_per_s_together": 1e3 * args.copies / mean, "copy_results": copies}
+    print(f"{args.copies} copies at once: CPU per frame " + " / ".join(f"{ms:.0f}" for ms in per_copy)
+          + f" ms: the machine gives this work {result['frames_per_s_together']:.2f} frames/s")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 
