@@ -12,6 +12,8 @@ import os
 import secrets
 import signal
 import struct
+import subprocess
+import sys
 import threading
 import time
 import zlib
@@ -427,3 +429,35 @@ def test_a_used_run_folder_is_refused_unless_forced(tmp_path):
     (tmp_path / "file").write_text("x")
     with pytest.raises(RunError, match="not a folder"):
         prepare_out(tmp_path / "file", force=True)
+
+
+def test_lower_priority_lowers_every_thread_and_the_session_group():
+    """In a child process of its own session (as `coperc run` starts agents): every thread's nice
+    value, and on Linux with autogroup the session group's, goes up by the amount asked."""
+    if not Path("/proc/self/task").is_dir():
+        pytest.skip("per-thread priorities are read from /proc (Linux)")
+    code = """
+import json, os, threading
+from pathlib import Path
+from coperc.runtime.protocol import lower_priority
+
+def state():
+    group = Path("/proc/self/autogroup")
+    return {"threads": [os.getpriority(os.PRIO_PROCESS, int(t.name)) for t in Path("/proc/self/task").iterdir()],
+            "group": int(group.read_text().split("nice")[1]) if group.exists() else None}
+
+stop = threading.Event()
+threading.Thread(target=stop.wait).start()
+before = state()
+lower_priority(3)
+print(json.dumps([before, state()]))
+stop.set()
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                         start_new_session=True).stdout
+    before, after = json.loads(out)
+    assert len(before["threads"]) >= 2
+    assert after["threads"] == [min(19, n + 3) for n in before["threads"]]
+    enabled = Path("/proc/sys/kernel/sched_autogroup_enabled")
+    if before["group"] is not None and enabled.exists() and enabled.read_text().strip() == "1":
+        assert after["group"] == min(19, before["group"] + 3)   # raising a nice value needs no privilege

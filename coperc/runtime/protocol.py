@@ -254,7 +254,7 @@ def lower_priority(niceness: int) -> None:
         try:
             current = os.getpriority(os.PRIO_PROCESS, int(tid.name))
             os.setpriority(os.PRIO_PROCESS, int(tid.name), min(19, current + niceness))
-        except (ProcessLookupError, PermissionError):   # a thread that ended meanwhile
+        except (ProcessLookupError, PermissionError):   # a thread that ended meanwhile, or not ours to change
             continue
     try:
         current = int(autogroup.read_text().split("nice")[1])   # "/autogroup-25 nice 0"
