@@ -1,0 +1,23 @@
+# Sixth stage of TVB, prepared: the third stage's recipe (configs/tvb-stage3.yaml) once more,
+# from the shipped fifth-stage weights, with the encoder trained again and the preset's head
+# (the latent on the query grid, BAF attending once). The fourth stage, the same recipe from
+# the third's result, gained 0.008 vehicle IoU on the intersection's test split; this asks
+# whether another cycle still gains. It changes the encoder, so the cooperative TVBs must be
+# retrained over it before it can ship (docs/model-card.md, "Cooperative TVBs").
+#
+#   coperc train --config configs/tvb-stage6.yaml --data data/v3 --out runs/tvb-s6
+kind: tvb
+preset: tvb
+model:
+  kl_warmup_steps: 0
+init_from: coperc/weights/tvb.pt
+steps: 2000
+batch_size: 4
+lr: 0.0005
+warmup_steps: 50
+val_every: 250
+val_limit: 0
+val_samples: 4
+seed: 3
+threads: 2
+vehicle_target: visible
