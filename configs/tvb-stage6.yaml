@@ -4,6 +4,8 @@
 # the third's result, gained 0.008 vehicle IoU on the intersection's test split; this asks
 # whether another cycle still gains. It changes the encoder, so the cooperative TVBs must be
 # retrained over it before it can ship (docs/model-card.md, "Cooperative TVBs").
+# Result, two seeds (docs/model-card.md, "Sixth stage"): intersection vehicle 0.401 in both,
+# against the fifth stage's 0.394, inside the intervals: no difference, not shipped.
 #
 #   coperc train --config configs/tvb-stage6.yaml --data data/v3 --out runs/tvb-s6
 kind: tvb
