@@ -120,7 +120,7 @@ def main() -> None:
     print("fuse by strategy, ms per frame (fusions): "
           + ", ".join(f"{k} {v['ms']:.0f} ({v['calls']:.1f})" for k, v in by_strategy.items()))
     print(f"CPU per frame {cpu_ms:.0f} ms: at best {result['fastest_frames_per_s']['2_cores']:.2f} frames/s on "
-          f"2 cores kept busy")
+          f"2 cores kept busy, if the cores add up (--copies 2 measures whether they do)")
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")
 
