@@ -56,6 +56,8 @@ class VehicleNode:
         self.renderer = Renderer(self.rig, scenario.cameras.max_distance, scenario.seed)
         self.kind = PayloadKind.CANDIDATES if scenario.fusion.payload == "candidates" else PayloadKind.CONFIDENCE
         self.send_features = bool(scenario.fusion.feature_level)
+        # a peer sending confidence maps sends no candidates: their sigmoid alone costs 3 ms a frame
+        self.sends_candidates = send_own or (send_levels and self.kind == PayloadKind.CANDIDATES)
         self.sweep = LinkSweep.of(scenario)
         # (level name, bytes a frame's message may take at that level's bandwidth)
         self.budgets = [(level.name, bytes_per_frame(level.bandwidth_mbps, scenario.frame_rate))
@@ -72,8 +74,7 @@ class VehicleNode:
     def perceive(self, frame: WorldFrame, cav: int
                  ) -> tuple[np.ndarray | None, np.ndarray, np.ndarray, dict[str, float]]:
         """Candidate probabilities (N, 3, H, W), fused probabilities (3, H, W) and BEV features
-        (C, h, w), float32, + timing. The candidates are None when this vehicle sends none (a peer
-        sending confidence maps): their sigmoid alone costs 3 ms a frame."""
+        (C, h, w), float32, + timing. The candidates are None when this vehicle sends none."""
         t0 = time.perf_counter()
         views = self.renderer.render(frame, cav)
         t1 = time.perf_counter()
@@ -82,8 +83,7 @@ class VehicleNode:
         generator = torch.Generator().manual_seed(self.sweep.latent_seed(frame.index, cav))
         features = self.model.encoder(images, self._geometry["intrinsics"], self._geometry["cam_to_ego"])
         out = self.model.decode(features, {}, samples=self.samples, generator=generator, uncertainty=False)
-        sends_candidates = self.send_own or (self.send_levels and self.kind == PayloadKind.CANDIDATES)
-        candidates = torch.sigmoid(out["candidates"][0]).numpy() if sends_candidates else None
+        candidates = torch.sigmoid(out["candidates"][0]).numpy() if self.sends_candidates else None
         fused = torch.sigmoid(out["fused"][0]).numpy()
         t2 = time.perf_counter()
         return candidates, fused, features[0].numpy(), {"render_ms": 1e3 * (t1 - t0), "model_ms": 1e3 * (t2 - t1)}
