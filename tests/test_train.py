@@ -6,6 +6,7 @@ import json
 from pathlib import Path
 
 import cv2
+import numpy as np
 import pytest
 import yaml
 
@@ -54,6 +55,16 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tiny_model, tmp_pa
     assert weather.split(", ")[0] in ("day", "dusk", "night") and weather.split(", ")[1] in ("dry", "rain")
     assert part["frames"] == figures["frames"] and part["iou_opv2v"] == pytest.approx(figures["iou_opv2v"], nan_ok=True)
     assert len(list(pictures.glob("*.png"))) == 1
+    # per frame: a name and (tp, fp, fn) per class, summing to the accumulated figures
+    counts = np.array(figures["per_frame"]["counts"])
+    assert counts.shape == (figures["frames"], 3, 3) and len(set(figures["per_frame"]["names"])) == figures["frames"]
+    tp, fp, fn = counts.sum(0)[1]
+    assert tp / (tp + fp + fn) == pytest.approx(figures["iou_cvt"]["drivable"])
+    # a model compared with itself, frame by frame: no difference, exactly
+    compared = tmp_path / "compare.json"
+    assert main(["compare", str(report), str(report), "--json", str(compared)]) == 0
+    drivable = json.loads(compared.read_text())["opv2v"]["drivable"]
+    assert drivable == {"difference": 0.0, "ci95": [0.0, 0.0], "verdict": "no difference"}
 
     # The BAF-versus-mean ablation at inference: same weights, candidates averaged.
     mean_report = tmp_path / "eval-mean.json"

@@ -1,10 +1,12 @@
-"""`coperc eval`: score a checkpoint on a dataset split."""
+"""`coperc eval`: score a checkpoint on a dataset split; `coperc compare`: two scored models, paired."""
 
 from __future__ import annotations
 
 import argparse
 import json
+import re
 from pathlib import Path
+from typing import Any
 
 from coperc.cli.common import UserError, non_negative, positive, torch_device
 
@@ -32,6 +34,19 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=non_negative, default=0, help="seed of the latent draws (default 0)")
     p.add_argument("--device", choices=("cpu", "cuda"), default="cpu", help="where to run (default cpu)")
     p.set_defaults(run=cmd_eval)
+
+    p = subparsers.add_parser(
+        "compare", help="two scored models on the same frames: the IoU difference and its 95 %% interval",
+        description="Compare two models that `coperc eval --json` scored on the same traffic: per class "
+                    "the difference of their IoUs (per frame and accumulated), with a 95 % interval from a "
+                    "paired bootstrap over the frames both scored, and whether one is ahead beyond it. Frames "
+                    "pair up by sample name, so the same traffic written twice (another image size) pairs too. "
+                    "With one file, its two models (`coperc eval CHECKPOINT --baseline B`) are compared; with "
+                    "two, the first model of each.")
+    p.add_argument("files", nargs="+", metavar="EVAL_JSON", help="one or two files written by coperc eval --json")
+    p.add_argument("--resamples", type=positive, default=1000, help="bootstrap resamples (default 1000)")
+    p.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    p.set_defaults(run=cmd_compare)
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
@@ -76,10 +91,85 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 f"{k} {v:.3f}" for k, v in part["iou_opv2v"].items() if v is not None) + f"; ECE {part['ece']:.4f}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(report, indent=2) + "\n")
+        Path(args.json).write_text(report_json(report))
         print(f"wrote {args.json}")
     if args.pictures:
         drawn = write_bev_pictures(models, split, args.pictures, args.pictures_count, samples=args.samples,
                                    seed=args.seed, device=device)
         print(f"wrote {drawn} pictures to {args.pictures}")
+    return 0
+
+
+def report_json(report: dict[str, Any]) -> str:
+    """The report as indented JSON, with each (tp, fp, fn) triple of "per_frame" on one line."""
+    return re.sub(r"\[\s+(-?\d+),\s+(-?\d+),\s+(-?\d+)\s+\]", r"[\1, \2, \3]", json.dumps(report, indent=2)) + "\n"
+
+
+def _scored_models(path: str) -> list[Any]:
+    """The ScoredFrames of every model in one `coperc eval --json` file (UserError naming what is wrong)."""
+    import numpy as np
+
+    from coperc.eval.compare import ScoredFrames
+
+    file = Path(path)
+    if not file.is_file():
+        raise UserError(f"{path}: no such file")
+    try:
+        report = json.loads(file.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        raise UserError(f"{path}: not a readable JSON file ({err})") from err
+    models = report.get("models") if isinstance(report, dict) else None
+    if not isinstance(models, dict) or not models:
+        raise UserError(f"{path}: not written by coperc eval --json (no \"models\")")
+    scored = []
+    for name, figures in models.items():
+        frames = figures.get("per_frame") if isinstance(figures, dict) else None
+        if not isinstance(frames, dict) or "names" not in frames or "counts" not in frames:
+            raise UserError(f"{path}: model {name} has no per-frame counts; score it again with this "
+                            "version's coperc eval --json")
+        counts = np.asarray(frames["counts"], dtype=np.int64)
+        if counts.ndim != 3 or counts.shape[2] != 3 or len(counts) != len(frames["names"]):
+            raise UserError(f"{path}: model {name}: per_frame counts must be (frames, classes, 3) with one "
+                            f"name per frame, got shape {counts.shape} for {len(frames['names'])} names")
+        scored.append(ScoredFrames(f"{name} ({path})", [str(n) for n in frames["names"]], counts))
+    return scored
+
+
+def cmd_compare(args: argparse.Namespace) -> int:
+    """Print (and optionally write) the paired IoU differences of two scored models."""
+    from coperc.eval.compare import pair, paired_difference, verdict
+    from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
+
+    if len(args.files) > 2:
+        raise UserError(f"compare: expected one or two eval JSON files, got {len(args.files)}")
+    if len(args.files) == 1:
+        models = _scored_models(args.files[0])
+        if len(models) != 2:
+            raise UserError(f"{args.files[0]}: holds {len(models)} model(s); one file is compared only when it "
+                            "holds two (coperc eval CHECKPOINT --baseline B), else give two files")
+        a, b = models
+    else:
+        a, b = (_scored_models(path)[0] for path in args.files)
+    try:
+        counts_a, counts_b, names = pair(a, b)
+    except ValueError as err:
+        raise UserError(str(err)) from err
+    if counts_a.shape[1] != len(CLASS_NAMES):
+        raise UserError(f"{a.label}: {counts_a.shape[1]} classes, expected {len(CLASS_NAMES)} ({', '.join(CLASS_NAMES)})")
+    diff = paired_difference(counts_a, counts_b, resamples=args.resamples)
+    print(f"A = {a.label}\nB = {b.label}\n{len(names)} frames paired by name (A scored {len(a.names)}, "
+          f"B {len(b.names)}); A - B with its 95 % interval, a paired bootstrap of {args.resamples} resamples")
+    out: dict[str, Any] = {"a": a.label, "b": b.label, "frames": len(names), "resamples": args.resamples}
+    for way, title in (("opv2v", "per frame"), ("cvt", "accumulated")):
+        print(f"  {title}:")
+        out[way] = {}
+        for name, (value, low, high) in zip(CLASS_NAMES, diff[way]):
+            said = verdict(value, low, high, "A", "B")
+            out[way][name] = {"difference": finite_or_none(value), "ci95": [finite_or_none(low), finite_or_none(high)],
+                              "verdict": said}
+            print(f"    {name:9s} {value:+.4f} [{low:+.4f}, {high:+.4f}]  {said}")
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=2) + "\n")
+        print(f"wrote {args.json}")
     return 0

@@ -155,8 +155,10 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
              label_text: str = "eval") -> dict[str, object]:
     """Every figure of `model` on `split` (eval mode; the model is left in eval mode).
 
-    Where the split's files record the weather, "by_weather" holds the same figures for each
-    weather ("night, rain", ...) alone."""
+    "per_frame" holds each frame's name and confusion counts ("names" (F,), "counts" (F, 3, 3) of
+    true positives, false positives, false negatives per class), for paired comparisons
+    (coperc.eval.compare). Where the split's files record the weather, "by_weather" holds the
+    same figures for each weather ("night, rain", ...) alone."""
     model.eval()
     generator = torch.Generator(device=device).manual_seed(seed)
     scores = Scores()
@@ -176,6 +178,8 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
             if weather[sample] is not None:
                 by_weather[weather[sample]].add_measured(frame)
     summary = scores.summary()
+    # what `coperc compare` pairs: each frame's name and its (class, tp / fp / fn) counts
+    summary["per_frame"] = {"names": list(split.names), "counts": np.stack(scores.iou.frame_counts).tolist()}
     if by_weather:
         summary["by_weather"] = {label: part.summary() for label, part in by_weather.items()}
     return summary

@@ -47,6 +47,15 @@ def iou_from_counts(counts: np.ndarray) -> np.ndarray:
         return np.where(union > 0, tp / np.maximum(union, 1), np.nan)
 
 
+def opv2v_of_resamples(counts: np.ndarray, picks: np.ndarray) -> np.ndarray:
+    """Per-frame IoU averaged over the frames where a class is defined, for each row of frame
+    indices `picks` (R, F'): counts (F, C, 3) -> (R, C), NaN where a class is defined in no pick."""
+    ious = iou_from_counts(counts)                                                # (F, C)
+    defined = np.isfinite(ious)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(defined, ious, 0.0)[picks].sum(1) / defined[picks].sum(1)
+
+
 @dataclass
 class IoUAccumulator:
     """Collects per-frame IoU (OPV2V style) and summed counts (CVT style) for C classes."""
@@ -100,12 +109,8 @@ class IoUAccumulator:
         if not self.frame_counts:
             return {"opv2v": np.full((self.classes, 2), np.nan), "cvt": np.full((self.classes, 2), np.nan)}
         counts = np.stack(self.frame_counts)                                      # (F, C, 3)
-        ious = iou_from_counts(counts)                                            # (F, C)
-        picks = np.random.default_rng(seed).integers(0, len(ious), size=(resamples, len(ious)))
-        defined = np.isfinite(ious)
-        frame_sums = np.where(defined, ious, 0.0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            opv2v = frame_sums[picks].sum(1) / defined[picks].sum(1)              # (R, C)
+        picks = np.random.default_rng(seed).integers(0, len(counts), size=(resamples, len(counts)))
+        opv2v = opv2v_of_resamples(counts, picks)                                 # (R, C)
         cvt = iou_from_counts(counts[picks].sum(1))                               # (R, C)
         tail = (1.0 - level) / 2.0 * 100.0
 
