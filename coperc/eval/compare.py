@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from coperc.eval.metrics import iou_from_counts, opv2v_of_resamples
+from coperc.eval.metrics import cvt_of_resamples, opv2v_of_resamples, percentile_bounds
 
 
 @dataclass(frozen=True)
@@ -58,16 +58,12 @@ def paired_difference(counts_a: np.ndarray, counts_b: np.ndarray, resamples: int
     frames = len(counts_a)
     everything = np.arange(frames)[None]
     picks = np.random.default_rng(seed).integers(0, frames, size=(resamples, frames))
-    tail = (1.0 - level) / 2.0 * 100.0
     out = {}
-    for way, score in (("opv2v", opv2v_of_resamples), ("cvt", lambda c, p: iou_from_counts(c[p].sum(1)))):
+    for way, score in (("opv2v", opv2v_of_resamples), ("cvt", cvt_of_resamples)):
         point = (score(counts_a, everything) - score(counts_b, everything))[0]    # (C,)
-        spread = score(counts_a, picks) - score(counts_b, picks)                  # (R, C)
-        rows = np.full((len(point), 3), np.nan)
-        for c, value in enumerate(point):
-            col = spread[:, c][np.isfinite(spread[:, c])]
-            if np.isfinite(value) and len(col):
-                rows[c] = [value, *np.percentile(col, [tail, 100.0 - tail])]
+        bounds = percentile_bounds(score(counts_a, picks) - score(counts_b, picks), level)
+        rows = np.column_stack([point, bounds])
+        rows[~(np.isfinite(point) & np.isfinite(bounds).all(axis=1))] = np.nan
         out[way] = rows
     return out
 

@@ -56,6 +56,23 @@ def opv2v_of_resamples(counts: np.ndarray, picks: np.ndarray) -> np.ndarray:
         return np.where(defined, ious, 0.0)[picks].sum(1) / defined[picks].sum(1)
 
 
+def cvt_of_resamples(counts: np.ndarray, picks: np.ndarray) -> np.ndarray:
+    """IoU from the counts summed over each row of frame indices `picks` (R, F'): (F, C, 3) -> (R, C)."""
+    return iou_from_counts(counts[picks].sum(1))
+
+
+def percentile_bounds(values: np.ndarray, level: float = 0.95) -> np.ndarray:
+    """(R, C) resampled figures -> (C, 2) percentile interval per column over its finite values,
+    NaN for a column with none."""
+    tail = (1.0 - level) / 2.0 * 100.0
+    out = np.full((values.shape[1], 2), np.nan)
+    for c in range(values.shape[1]):
+        col = values[:, c][np.isfinite(values[:, c])]
+        if len(col):
+            out[c] = np.percentile(col, [tail, 100.0 - tail])
+    return out
+
+
 @dataclass
 class IoUAccumulator:
     """Collects per-frame IoU (OPV2V style) and summed counts (CVT style) for C classes."""
@@ -110,19 +127,8 @@ class IoUAccumulator:
             return {"opv2v": np.full((self.classes, 2), np.nan), "cvt": np.full((self.classes, 2), np.nan)}
         counts = np.stack(self.frame_counts)                                      # (F, C, 3)
         picks = np.random.default_rng(seed).integers(0, len(counts), size=(resamples, len(counts)))
-        opv2v = opv2v_of_resamples(counts, picks)                                 # (R, C)
-        cvt = iou_from_counts(counts[picks].sum(1))                               # (R, C)
-        tail = (1.0 - level) / 2.0 * 100.0
-
-        def bounds(values: np.ndarray) -> np.ndarray:
-            out = np.full((self.classes, 2), np.nan)
-            for c in range(self.classes):
-                col = values[:, c][np.isfinite(values[:, c])]
-                if len(col):
-                    out[c] = np.percentile(col, [tail, 100.0 - tail])
-            return out
-
-        return {"opv2v": bounds(opv2v), "cvt": bounds(cvt)}
+        return {"opv2v": percentile_bounds(opv2v_of_resamples(counts, picks), level),
+                "cvt": percentile_bounds(cvt_of_resamples(counts, picks), level)}
 
 
 @dataclass
