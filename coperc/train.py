@@ -362,6 +362,7 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") 
     state = source.state_dict()
     if isinstance(target, TVB) and isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead):
         state = coarse_head_state(state, target)
+    state = with_new_context_blocks(state, target)
     try:
         target.load_state_dict(state)
     except RuntimeError as err:
@@ -380,6 +381,15 @@ def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, 
             out["head.mean." + key[len("head."):]] = value
     out.update({"head." + k: v for k, v in target.head.state_dict().items() if k.startswith("residual.")})
     return out
+
+
+def with_new_context_blocks(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """`state` of a model without decoder context blocks, for a `target` with them: the blocks keep
+    `target`'s own start, the identity (decoder.py, ContextBlock), so `target` begins as the source."""
+    prefix = "decoder.context."
+    if any(k.startswith(prefix) for k in state):
+        return state
+    return {**state, **{k: v for k, v in target.state_dict().items() if k.startswith(prefix)}}
 
 
 def init_encoder(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:

@@ -493,3 +493,33 @@ def test_the_plain_decoder_reads_the_bev_features_not_the_prior_net():
         _, mu, log_sigma = model.prior(x)
         z = gaussian_sample(mu, log_sigma, 2, torch.Generator().manual_seed(0))
         assert torch.allclose(out["candidates"], model.head(model.decoder(x), z), atol=1e-6)
+
+
+def test_new_context_blocks_start_a_trained_tvb_unchanged_and_then_learn(tmp_path):
+    """A TVB with decoder context blocks, started from a checkpoint without them, gives the
+    source's outputs (the blocks begin as the identity), and the blocks' dilations widen what a
+    cell of the decoder's input depends on once their weights move."""
+    from coperc.train import init_weights
+    torch.manual_seed(0)
+    source = build_model("tvb", SMALL).eval()
+    save(tmp_path / "tvb.pt", source, SMALL)
+    with_context = dataclasses.replace(SMALL, context_dilations=(1, 2))
+    target = build_model("tvb", with_context).eval()
+    assert len(target.decoder.context) == 2
+    init_weights(target, tmp_path / "tvb.pt")
+    x = torch.randn(1, SMALL.embed_dim, 8, 8)  # any sign: fused features need not be >= 0
+    with torch.no_grad():
+        a = target.decode(x, {}, samples=3, generator=torch.Generator().manual_seed(1))
+        b = source.decode(x, {}, samples=3, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a["candidates"], b["candidates"])
+    for block in target.decoder.context:  # once trained, each block reaches `dilation` cells further
+        torch.nn.init.normal_(block.body[-1].weight)
+    probe = x.clone().requires_grad_(True)
+    target.decoder.context(probe)[0, :, 0, 0].sum().backward()
+    reached = probe.grad[0].abs().sum(0) > 0
+    assert reached[3, 3] and not reached[0, 4] and not reached[4, 0]  # a 3x3 at dilation 1, then at 2
+
+
+def test_context_dilations_must_be_positive():
+    with pytest.raises(ValueError, match="context_dilations"):
+        dataclasses.replace(SMALL, context_dilations=(1, 0))

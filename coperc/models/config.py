@@ -62,6 +62,9 @@ class ModelConfig:
                                    # block with its finer blocks as skips, then decoder_channels; False,
                                    # decoder_channels straight from x, as the CVT baseline's decoder
                                    # (the prior net then only gives the latent). An ablation.
+    context_dilations: tuple[int, ...] = ()  # one dilated residual block per entry on the decoder's input, at
+                                   # the query resolution, before the up-blocks (decoder.py, ContextBlock):
+                                   # (1, 2, 4) widens what a query cell sees by 7 cells each way. () = none
 
     # --- CFLOW: prior p(z|x), posterior q(z|x,c), planar flow, latent-injection head -------
     latent_channels: tuple[int, ...] = (32, 48, 64, 64)  # m = len(...) residual blocks per latent net
@@ -146,6 +149,8 @@ class ModelConfig:
             raise bad("latent_stride", f"a power of two dividing the grid {self.bev_height}x{self.bev_width}")
         if self.baf_kernel < 1 or self.baf_kernel % 2 == 0:
             raise bad("baf_kernel", "an odd number >= 1")
+        if any(d < 1 for d in self.context_dilations):
+            raise bad("context_dilations", "dilations >= 1")
         if len(self.pos_weight) != NUM_CLASSES:
             raise bad("pos_weight", f"{NUM_CLASSES} entries")
         for name in ("l1", "l2", "l3", "iou_weight", "fused_weight", "focal_gamma", "free_nats",

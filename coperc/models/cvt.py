@@ -25,7 +25,7 @@ class CVT(nn.Module):
     @classmethod
     def from_config(cls, cfg: ModelConfig) -> CVT:
         """Build every part a ModelConfig describes (latent, flow and BAF settings are not used)."""
-        decoder = BevDecoder(cfg.embed_dim, (), cfg.decoder_channels)
+        decoder = BevDecoder(cfg.embed_dim, (), cfg.decoder_channels, cfg.context_dilations)
         return cls(cfg, CrossViewEncoder.from_config(cfg), decoder, PlainHead(decoder.out_channels, cfg.head_channels))
 
     def forward(self, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:

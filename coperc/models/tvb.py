@@ -62,8 +62,8 @@ class TVB(nn.Module):
         dim, chans = cfg.embed_dim, cfg.latent_channels
         # the posterior sees c = target - 0.5 folded losslessly onto the query grid (pixel_unshuffle)
         posterior_in = dim + NUM_CLASSES * cfg.query_stride ** 2
-        decoder = (BevDecoder(chans[-1], chans[-2::-1], chans[-2::-1] + cfg.decoder_channels) if cfg.decoder_over_prior
-                   else BevDecoder(dim, (), cfg.decoder_channels))
+        decoder = (BevDecoder(chans[-1], chans[-2::-1], chans[-2::-1] + cfg.decoder_channels, cfg.context_dilations)
+                   if cfg.decoder_over_prior else BevDecoder(dim, (), cfg.decoder_channels, cfg.context_dilations))
         return cls(cfg,
                    CrossViewEncoder.from_config(cfg),
                    LatentEncoder(dim, chans, cfg.latent_dim),
