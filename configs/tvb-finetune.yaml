@@ -7,6 +7,7 @@
 kind: tvb
 preset: tvb
 model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
   latent_stride: 1            # the paper's per-cell head and per-candidate BAF, as this stage was trained
   baf_per_candidate: true
   kl_warmup_steps: 0

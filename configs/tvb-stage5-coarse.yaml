@@ -9,6 +9,7 @@
 kind: tvb
 preset: tvb
 model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
   kl_warmup_steps: 0
   latent_stride: 4
   baf_per_candidate: false

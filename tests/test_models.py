@@ -501,8 +501,9 @@ def test_new_context_blocks_start_a_trained_tvb_unchanged_and_then_learn(tmp_pat
     cell of the decoder's input depends on once their weights move."""
     from coperc.train import init_weights
     torch.manual_seed(0)
-    source = build_model("tvb", SMALL).eval()
-    save(tmp_path / "tvb.pt", source, SMALL)
+    without = dataclasses.replace(SMALL, context_dilations=())
+    source = build_model("tvb", without).eval()
+    save(tmp_path / "tvb.pt", source, without)
     with_context = dataclasses.replace(SMALL, context_dilations=(1, 2))
     target = build_model("tvb", with_context).eval()
     assert len(target.decoder.context) == 2

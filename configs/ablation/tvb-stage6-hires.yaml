@@ -12,6 +12,7 @@
 kind: tvb
 preset: tvb
 model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
   kl_warmup_steps: 0
 init_from: coperc/weights/tvb.pt
 steps: 2000
