@@ -63,8 +63,9 @@ class ModelConfig:
                                    # decoder_channels straight from x, as the CVT baseline's decoder
                                    # (the prior net then only gives the latent). An ablation.
     context_dilations: tuple[int, ...] = ()  # one dilated residual block per entry on the decoder's input, at
-                                   # the query resolution, before the up-blocks (decoder.py, ContextBlock):
-                                   # (1, 2, 4) widens what a query cell sees by 7 cells each way. () = none
+                                   # its resolution (the query grid; with decoder_over_prior, the prior
+                                   # net's coarsest block), before the up-blocks (decoder.py, ContextBlock):
+                                   # (1, 2, 4) widens what an input cell sees by 7 cells each way. () = none
 
     # --- CFLOW: prior p(z|x), posterior q(z|x,c), planar flow, latent-injection head -------
     latent_channels: tuple[int, ...] = (32, 48, 64, 64)  # m = len(...) residual blocks per latent net
@@ -190,8 +191,9 @@ class ModelConfig:
 # CVT's decoder (with the paper's U-Net over the prior net its vehicles did not learn), and its latent
 # acts on the query grid with BAF attending once (on a CPU the paper's per-cell head and per-candidate
 # attention made N = 30 cost twice N = 1), and its decoder starts with three dilated context blocks
-# (its 4x finer query saw too little of the road around each cell: drivable area and lanes gained). The OPV2V ones follow the paper (ResNet-34 layout,
-# 128-channel BEV query at half the 256 grid for TVB, 1/8 for CVT; per-cell head, BAF per candidate).
+# (its 4x finer query saw too little of the road around each cell: drivable area and lanes gained).
+# The OPV2V ones follow the paper (ResNet-34 layout, 128-channel BEV query at half the 256 grid for
+# TVB, 1/8 for CVT; per-cell head, BAF per candidate).
 GEOMETRIC: dict[str, Any] = {"geometric_prior": True, "neck_strides": (4, 8, 16), "attend_strides": (4,)}
 PRESETS: dict[str, ModelConfig] = {
     "tvb": ModelConfig(**GEOMETRIC, decoder_over_prior=False, latent_stride=4, baf_per_candidate=False,
