@@ -24,7 +24,8 @@ from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import DType, PayloadKind, WireError, decode_message, encode_message
 
 CTX = mp.get_context("spawn")
-DEADLINE = 8.0  # seconds a child waits for anything before giving up
+DEADLINE = 30.0  # seconds to wait for a child before giving up: a passing test never waits it out, and a
+# machine under load has taken more than 8 s to spawn one (import numpy and zenoh) and reach "ready"
 
 
 @contextlib.contextmanager
