@@ -3,8 +3,8 @@
     python benchmarks/bench_model.py [--repeats R] [--threads T] [--image-size H W] [--no-context] [--json FILE] [--default-allocator]
 
 Eval mode, torch.inference_mode, batch 1, default 'tvb' and 'cvt' presets (4 cameras of 96x128
-unless --image-size says otherwise, BEV 128x128; --no-context times TVB without its decoder's context
-blocks, the sixth stage's architecture). Reports TVB(K=4, N=30) / CVT (target <= 1.84, the paper's 35 against 19 FPS), N=30 / N=1 (<= 1.15) and
+unless --image-size says otherwise, BEV 128x128; --no-context times both without their decoders'
+context blocks, the architecture of the sixth-stage TVB and the fourth-stage CVT). Reports TVB(K=4, N=30) / CVT (target <= 1.84, the paper's 35 against 19 FPS), N=30 / N=1 (<= 1.15) and
 K=6 / K=0 (<= 1.05). The flow does not run at inference, so K changes parameters only.
 """
 
@@ -25,7 +25,7 @@ def main() -> None:
     parser.add_argument("--image-size", type=int, nargs=2, default=(96, 128), metavar=("H", "W"),
                         help="camera image height and width in pixels (default 96 128, the default rig's)")
     parser.add_argument("--no-context", action="store_true",
-                        help="TVB without the decoder's context blocks (context_dilations: []), to time what they cost")
+                        help="CVT and TVB without their decoders' context blocks (context_dilations: []), to time what they cost")
     parser.add_argument("--json", type=Path, default=None)
     parser.add_argument("--default-allocator", action="store_true",
                         help="leave the C library's allocator as it is (coperc keeps freed memory: coperc/allocator.py)")
@@ -34,7 +34,7 @@ def main() -> None:
         parser.error(f"--image-size: expected at least 32 x 32 pixels (the backbone's coarsest stride), got {args.image_size}")
     result = bench_model(repeats=args.repeats, warmup=args.warmup, threads=args.threads,
                          image_hw=tuple(args.image_size), keep_memory=not args.default_allocator,
-                         tvb_overrides={"context_dilations": ()} if args.no_context else None)
+                         overrides={"context_dilations": ()} if args.no_context else None)
     print(format_table(result))
     if args.json:
         args.json.write_text(json.dumps(result, indent=2) + "\n")

@@ -4,7 +4,8 @@
 #   coperc train --config configs/cvt-finetune.yaml --data data/v2 --out runs/cvt-ft
 kind: cvt
 preset: cvt
-model: {}
+model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
 init_from: coperc/weights/cvt.pt
 steps: 1500
 batch_size: 8

@@ -4,7 +4,8 @@
 #   coperc train --config configs/cvt-stage3.yaml --data data/v3 --out runs/cvt-s3
 kind: cvt
 preset: cvt
-model: {}
+model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
 init_from: coperc/weights/cvt.pt
 steps: 2000
 batch_size: 8

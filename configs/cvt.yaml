@@ -3,7 +3,8 @@
 # coperc/weights/cvt.pt; TVB is compared with it.
 kind: cvt
 preset: cvt
-model: {}
+model:
+  context_dilations: []        # no decoder context blocks, as this stage was trained
 steps: 3000
 batch_size: 8
 lr: 0.002

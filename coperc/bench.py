@@ -49,7 +49,7 @@ def _batch(cameras: int, height: int, width: int, scenario: str | Path | None) -
 def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[int] = (1, 10, 30, 50, 100),
                 repeats: int = 15, warmup: int = 3, threads: int | None = None, cameras: int = 4,
                 image_hw: tuple[int, int] = (96, 128), scenario: str | Path | None = None,
-                seed: int = 0, keep_memory: bool = True, tvb_overrides: dict[str, Any] | None = None
+                seed: int = 0, keep_memory: bool = True, overrides: dict[str, Any] | None = None
                 ) -> dict[str, Any]:
     """Median CPU latency (ms) and parameter counts of CVT and TVB over K x N, plus the target ratios.
 
@@ -57,20 +57,21 @@ def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[i
     work, the full K x N grid is timed only at the reference K (4, or the first given) and every
     other K at N = 30 (or the first N given). keep_memory: first keep freed memory in the
     process (`coperc.allocator`), as every coperc command and agent does; False measures glibc's
-    default only if nothing in this process has kept it already. tvb_overrides: ModelConfig fields
-    that replace the preset's for every TVB timed (an ablation's cost). Returns a JSON-ready dict.
+    default only if nothing in this process has kept it already. overrides: ModelConfig fields
+    that replace the presets' for every model timed, CVT and TVB (an ablation's cost). Returns a
+    JSON-ready dict.
     """
     if threads is not None:
         torch.set_num_threads(threads)
     memory_kept = keep_freed_memory() if keep_memory else False
     torch.manual_seed(seed)
     batch = _batch(cameras, *image_hw, scenario)
-    models = {"cvt": build_model("cvt", PRESETS["cvt"]).eval()}
+    models = {"cvt": build_model("cvt", dataclasses.replace(PRESETS["cvt"], **(overrides or {}))).eval()}
     ref_k = 4 if 4 in flow_steps else flow_steps[0]
     ref_n = 30 if 30 in samples else samples[0]
     runs: dict[str, tuple[str, int | None]] = {"cvt": ("cvt", None)}
     for k in flow_steps:
-        config = dataclasses.replace(PRESETS["tvb"], **(tvb_overrides or {}), flow_steps=k)
+        config = dataclasses.replace(PRESETS["tvb"], **(overrides or {}), flow_steps=k)
         models[f"tvb_k{k}"] = build_model("tvb", config).eval()
         for n in samples if k == ref_k else (ref_n,):
             runs[f"tvb_k{k}_n{n}"] = (f"tvb_k{k}", n)
@@ -103,7 +104,7 @@ def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[i
         "setup": {"batch": 1, "cameras": cameras, "image_hw": list(image_hw),
                   "bev_hw": [PRESETS["tvb"].bev_height, PRESETS["tvb"].bev_width],
                   "repeats": repeats, "warmup": warmup, "reference": {"flow_steps": ref_k, "samples": ref_n},
-                  "tvb_overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in (tvb_overrides or {}).items()},
+                  "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in (overrides or {}).items()},
                   "freed_memory_kept": memory_kept},
         "latency_ms": latency, "params": params, "ratios": ratios,
         "targets": {k: {"max": v, "met": ratios[k] <= v} for k, v in TARGETS.items() if k in ratios},

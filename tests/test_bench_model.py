@@ -29,12 +29,13 @@ def test_bench_model_reports_every_configuration_and_ratio():
     assert "tvb_over_cvt" in table and "allocator:" in table
 
 
-def test_tvb_overrides_time_the_ablated_model():
-    """--no-context's path: the overrides reach every TVB timed, and the setup records them."""
+def test_overrides_time_the_ablated_models():
+    """--no-context's path: the overrides reach CVT and every TVB timed, and the setup records them."""
     from coperc.models import PRESETS, build_model
     base = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1)
     ablated = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1,
-                          tvb_overrides={"context_dilations": ()})
-    blocks = sum(p.numel() for p in build_model("tvb", PRESETS["tvb"]).decoder.context.parameters())
-    assert blocks > 0 and base["params"]["tvb_k4"] - ablated["params"]["tvb_k4"] == blocks
-    assert ablated["setup"]["tvb_overrides"] == {"context_dilations": []}
+                          overrides={"context_dilations": ()})
+    for kind, name in (("tvb", "tvb_k4"), ("cvt", "cvt")):
+        blocks = sum(p.numel() for p in build_model(kind, PRESETS[kind]).decoder.context.parameters())
+        assert blocks > 0 and base["params"][name] - ablated["params"][name] == blocks, kind
+    assert ablated["setup"]["overrides"] == {"context_dilations": []}

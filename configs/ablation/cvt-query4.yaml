@@ -7,6 +7,7 @@ preset: cvt
 model:
   query_stride: 4
   decoder_channels: [32, 16]
+  context_dilations: []        # no decoder context blocks, as this ablation was trained
 steps: 1500               # stopped after its step-1000 validation (docs/model-card.md)
 batch_size: 8
 lr: 0.002

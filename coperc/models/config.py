@@ -190,15 +190,16 @@ class ModelConfig:
 # strides 4, 8 and 16 merged at stride 4, one projected cross-view layer; "tvb" decodes x with
 # CVT's decoder (with the paper's U-Net over the prior net its vehicles did not learn), and its latent
 # acts on the query grid with BAF attending once (on a CPU the paper's per-cell head and per-candidate
-# attention made N = 30 cost twice N = 1), and its decoder starts with three dilated context blocks
-# (its 4x finer query saw too little of the road around each cell: drivable area and lanes gained).
+# attention made N = 30 cost twice N = 1). Both decoders start with three dilated context blocks
+# (TVB's 4x finer query saw too little of the road around each cell: drivable area and lanes
+# gained; CVT has them too, so that the baseline decodes as TVB does).
 # The OPV2V ones follow the paper (ResNet-34 layout, 128-channel BEV query at half the 256 grid for
 # TVB, 1/8 for CVT; per-cell head, BAF per candidate).
 GEOMETRIC: dict[str, Any] = {"geometric_prior": True, "neck_strides": (4, 8, 16), "attend_strides": (4,)}
 PRESETS: dict[str, ModelConfig] = {
     "tvb": ModelConfig(**GEOMETRIC, decoder_over_prior=False, latent_stride=4, baf_per_candidate=False,
                        context_dilations=(1, 2, 4)),
-    "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16), **GEOMETRIC),
+    "cvt": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16), **GEOMETRIC, context_dilations=(1, 2, 4)),
     # the paper's plain recipe: CVT's dense attention, the camera geometry learned from data
     "tvb-dense": ModelConfig(),
     "cvt-dense": ModelConfig(query_stride=8, decoder_channels=(32, 32, 16)),
