@@ -1,9 +1,10 @@
-# Seventh stage of TVB (shipped, seed 5): context blocks in the decoder. TVB lost drivable area
-# and lanes to CVT; its query is 4x finer than CVT's, so its one 3x3 block after the cross-view
-# layer sees 10 m around a cell where CVT's sees 20 m. Three dilated context blocks (dilations 1,
-# 2, 4; the preset's `context_dilations`) on the decoder's input widen that by 7 query cells
-# (14 m) each way (decoder.py, ContextBlock). They start as the identity, so step 0 is the
-# sixth-stage TVB. The encoder stays frozen: the BEV features vehicles send do not change.
+# Seventh stage of TVB (shipped until the eighth, seed 5): context blocks in the decoder. TVB
+# lost drivable area and lanes to CVT; its query is 4x finer than CVT's, so its one 3x3 block
+# after the cross-view layer sees 10 m around a cell where CVT's sees 20 m. Three dilated
+# context blocks (dilations 1, 2, 4; the preset's `context_dilations`) on the decoder's input
+# widen that by 7 query cells (14 m) each way (decoder.py, ContextBlock). They start as the
+# identity, so step 0 is the sixth-stage TVB. The encoder stays frozen: the BEV features
+# vehicles send do not change.
 # Its control is configs/ablation/tvb-stage7-control.yaml, the same run without the blocks.
 # Result, two seeds (docs/model-card.md, "Seventh stage"): paired frame by frame, ahead of the
 # control and of the sixth stage on every class of the intersection and in rain, in both seeds.

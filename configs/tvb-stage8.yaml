@@ -1,0 +1,27 @@
+# Eighth stage of TVB (shipped, seed 8): the seventh stage's model, 2000 more steps of the sixth
+# stage's recipe (the whole model trained, encoder included). The CVT baseline trained 6000
+# steps past its fourth stage (configs/cvt-context.yaml) gained on every class of every split;
+# TVB, whose batch is half CVT's, had then seen half CVT's samples since the fourth stage. This
+# asks whether TVB too was short of training. It changes the encoder, so the cooperative TVBs
+# were retrained over it (docs/model-card.md, "Cooperative TVBs").
+# Result, two seeds (docs/model-card.md, "Eighth stage"): paired frame by frame, ahead of the
+# seventh stage on every class of the intersection and the rain in both; seed 8 had the better
+# validation and shipped.
+#
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --out runs/tvb-s8              # --seed 8, the config's
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 7 --out runs/tvb-s8-seed7
+kind: tvb
+preset: tvb
+model:
+  kl_warmup_steps: 0
+init_from: coperc/weights/tvb.pt
+steps: 2000
+batch_size: 4
+lr: 0.0005
+warmup_steps: 50
+val_every: 250
+val_limit: 0
+val_samples: 4
+seed: 8
+threads: 1
+vehicle_target: visible
