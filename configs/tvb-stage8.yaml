@@ -1,15 +1,21 @@
-# Eighth stage of TVB (shipped, seed 8): the seventh stage's model, 2000 more steps of the sixth
-# stage's recipe (the whole model trained, encoder included). The CVT baseline trained 6000
-# steps past its fourth stage (configs/cvt-context.yaml) gained on every class of every split;
-# TVB, whose batch is half CVT's, had then seen half CVT's samples since the fourth stage. This
-# asks whether TVB too was short of training. It changes the encoder, so the cooperative TVBs
-# were retrained over it (docs/model-card.md, "Cooperative TVBs").
+# Eighth stage of TVB (seed 8, shipped until the tenth): the seventh stage's model, 2000 more
+# steps of the sixth stage's recipe (the whole model trained, encoder included). The CVT
+# baseline trained 6000 steps past its fourth stage (configs/cvt-context.yaml) gained on every
+# class of every split; TVB, whose batch is half CVT's, had then seen half CVT's samples since
+# the fourth stage. This asks whether TVB too was short of training. It changes the encoder, so
+# the cooperative TVBs were retrained over it (docs/model-card.md, "Cooperative TVBs").
 # Result, two seeds (docs/model-card.md, "Eighth stage"): paired frame by frame, ahead of the
 # seventh stage on every class of the intersection and the rain in both; seed 8 had the better
 # validation and shipped.
 #
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --out runs/tvb-s8              # --seed 8, the config's
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 7 --out runs/tvb-s8-seed7
+# The ninth and tenth stages are this recipe twice more, each from the stage before (the ninth
+# from the shipped eighth, `coperc/weights/tvb.pt` at the time; docs/model-card.md, "Ninth and
+# tenth stages"):
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 10 --out runs/tvb-s9-seed10
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s9-seed10/best.pt \
+#       --seed 12 --out runs/tvb-s10-seed12
 kind: tvb
 preset: tvb
 model:
