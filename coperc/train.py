@@ -362,7 +362,7 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") 
     state = source.state_dict()
     if isinstance(target, TVB) and isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead):
         state = coarse_head_state(state, target)
-    state = with_new_context_blocks(state, target)
+    state = with_new_parts(state, target)
     try:
         target.load_state_dict(state)
     except RuntimeError as err:
@@ -383,13 +383,25 @@ def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, 
     return out
 
 
-def with_new_context_blocks(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """`state` of a model without decoder context blocks, for a `target` with them: the blocks keep
-    `target`'s own start, the identity (decoder.py, ContextBlock), so `target` begins as the source."""
-    prefix = "decoder.context."
-    if any(k.startswith(prefix) for k in state):
-        return state
-    return {**state, **{k: v for k, v in target.state_dict().items() if k.startswith(prefix)}}
+# Parts a model may have that an earlier checkpoint lacks. Each starts at the target's own
+# weights: the decoder's context blocks begin as the identity (decoder.py, ContextBlock), and the
+# image head only adds training losses (image_head.py), so the target begins as the source.
+NEW_PART_PREFIXES = ("decoder.context.", "encoder.image_head.")
+# Inference never runs the image head, so a target without one drops a source's.
+TRAINING_ONLY_PREFIX = "encoder.image_head."
+
+
+def with_new_parts(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """`state` of a checkpoint, fitted to `target`: each of NEW_PART_PREFIXES' parts that `target`
+    has and `state` lacks starts at `target`'s own weights, and a training-only part that `target`
+    lacks is left out."""
+    own = target.state_dict()
+    for prefix in NEW_PART_PREFIXES:
+        if not any(k.startswith(prefix) for k in state):
+            state = {**state, **{k: v for k, v in own.items() if k.startswith(prefix)}}
+    if not any(k.startswith(TRAINING_ONLY_PREFIX) for k in own):
+        state = {k: v for k, v in state.items() if not k.startswith(TRAINING_ONLY_PREFIX)}
+    return state
 
 
 def init_encoder(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:

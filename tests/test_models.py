@@ -521,6 +521,27 @@ def test_new_context_blocks_start_a_trained_tvb_unchanged_and_then_learn(tmp_pat
     assert reached[3, 3] and not reached[0, 4] and not reached[4, 0]  # a 3x3 at dilation 1, then at 2
 
 
+def test_an_image_head_is_added_to_and_dropped_from_a_trained_tvb_without_changing_it(tmp_path):
+    """A TVB trained with image supervision starts from a checkpoint without the head (which gets
+    the target's own start), and a plain TVB from one with it (the head is left out): the BEV
+    outputs stay the source's either way, since inference never runs the head."""
+    from coperc.train import init_weights
+    torch.manual_seed(0)
+    plain_config = SMALL
+    aux_config = dataclasses.replace(SMALL, image_depth_weight=0.1, image_class_weight=0.1)
+    batch = make_batch(1, seed=3, targets=False)
+    for source_config, target_config in ((plain_config, aux_config), (aux_config, plain_config)):
+        source = build_model("tvb", source_config).eval()
+        save(tmp_path / "source.pt", source, source_config)
+        target = build_model("tvb", target_config).eval()
+        assert (target.encoder.image_head is None) == (target_config is plain_config)
+        init_weights(target, tmp_path / "source.pt")
+        with torch.no_grad():
+            a = target(batch, generator=torch.Generator().manual_seed(1))
+            b = source(batch, generator=torch.Generator().manual_seed(1))
+        torch.testing.assert_close(a["fused"], b["fused"])
+
+
 def test_context_dilations_must_be_positive():
     with pytest.raises(ValueError, match="context_dilations"):
         dataclasses.replace(SMALL, context_dilations=(1, 0))
