@@ -16,8 +16,10 @@
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 10 --out runs/tvb-s9-seed10
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s9-seed10/best.pt \
 #       --seed 12 --out runs/tvb-s10-seed12
-# An eleventh stage, from the shipped tenth, was measured and not shipped (checkpoints/tvb-next.pt):
+# The eleventh, from the shipped tenth, and the twelfth (shipped), from the eleventh:
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 13 --out runs/tvb-s11-seed13
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s11-seed13/best.pt \
+#       --seed 15 --out runs/tvb-s12-seed15
 kind: tvb
 preset: tvb
 model:
