@@ -1,7 +1,7 @@
 # configs/tvb.yaml with image-space supervision of the camera features (models/image_head.py):
 # per-pixel log-depth (L1) and class (cross-entropy) from data written with
-# `coperc dataset ... --aux-labels`. Not yet trained: the lever is built and tested
-# (tests/test_pixel_labels.py), its effect not measured.
+# `coperc dataset ... --aux-labels`. Not trained from scratch; the same head, added to the
+# eleventh-stage TVB for one stage, was measured in configs/tvb-image-aux-stage.yaml.
 kind: tvb
 preset: tvb
 model:
