@@ -98,6 +98,15 @@ def test_bad_training_configs_name_the_problem(tmp_path, doc, message):
         load_train_config(path)
 
 
+@pytest.mark.parametrize("path", sorted((ROOT / "configs").rglob("*.yaml")), ids=lambda p: str(p.relative_to(ROOT)))
+def test_every_shipped_config_loads(path):
+    """The configs that the model card's commands name parse and validate (the cooperative ones
+    with a fusion, as `coperc train --fusion` gives them)."""
+    overrides = {"fusion": "fcooper"} if path.name.startswith("coop") else None
+    config = load_train_config(path, overrides)
+    assert config.steps >= 1
+
+
 def test_missing_files_are_clear_errors(tmp_path, capsys):
     assert main(["train", "--config", str(tmp_path / "nope.yaml"), "--data", str(tmp_path), "--out", str(tmp_path)]) == 2
     assert "no such training config" in capsys.readouterr().err
