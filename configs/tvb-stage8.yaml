@@ -20,6 +20,8 @@
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 13 --out runs/tvb-s11-seed13
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s11-seed13/best.pt \
 #       --seed 15 --out runs/tvb-s12-seed15
+# A thirteenth, from the shipped twelfth, was measured and not shipped (checkpoints/tvb-next.pt):
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 19 --out runs/tvb-s13-seed19
 kind: tvb
 preset: tvb
 model:
