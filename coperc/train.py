@@ -383,12 +383,12 @@ def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, 
     return out
 
 
+# Inference never runs the image head, so a target without one drops a source's.
+TRAINING_ONLY_PREFIX = "encoder.image_head."
 # Parts a model may have that an earlier checkpoint lacks. Each starts at the target's own
 # weights: the decoder's context blocks begin as the identity (decoder.py, ContextBlock), and the
 # image head only adds training losses (image_head.py), so the target begins as the source.
-NEW_PART_PREFIXES = ("decoder.context.", "encoder.image_head.")
-# Inference never runs the image head, so a target without one drops a source's.
-TRAINING_ONLY_PREFIX = "encoder.image_head."
+NEW_PART_PREFIXES = ("decoder.context.", TRAINING_ONLY_PREFIX)
 
 
 def with_new_parts(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:
