@@ -138,7 +138,8 @@ def _scored_models(path: str) -> list[Any]:
 def cmd_compare(args: argparse.Namespace) -> int:
     """Print (and optionally write) the paired IoU differences of two scored models."""
     from coperc.eval.compare import pair, paired_difference, verdict
-    from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
+    from coperc.eval.evaluate import finite_or_none
+    from coperc.sim.bev import CLASS_NAMES
 
     if len(args.files) > 2:
         raise UserError(f"compare: expected one or two eval JSON files, got {len(args.files)}")

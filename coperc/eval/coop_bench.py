@@ -40,7 +40,7 @@ from coperc.comm.budget import choose_representation
 from coperc.comm.codecs import decode
 from coperc.comm.wire import PayloadKind
 from coperc.data.groups import GroupsInMemory
-from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
+from coperc.eval.evaluate import finite_or_none
 from coperc.eval.metrics import IoUAccumulator
 from coperc.fusion import (KNOWN_STRATEGIES, AgentFeatures, AgentMaps, FeatureLevelFusion, FusionInput,
                            FusionStrategy, build_strategies)
@@ -49,6 +49,7 @@ from coperc.models.coop import CooperativeTVB
 from coperc.models.cvt import CVT
 from coperc.models.tvb import TVB
 from coperc.progress import progress
+from coperc.sim.bev import CLASS_NAMES
 from coperc.warp import warp
 
 DEFAULT_BUDGETS: tuple[int | None, ...] = (None, 100_000, 30_000, 10_000, 3_000, 1_000)

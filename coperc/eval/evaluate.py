@@ -20,8 +20,8 @@ from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_hist
 from coperc.eval.pictures import colour_bev, label
 from coperc.models.config import NUM_CLASSES
 from coperc.progress import progress
+from coperc.sim.bev import CLASS_NAMES
 
-CLASS_NAMES = ("vehicle", "drivable", "lane")
 CALIBRATION_BINS = 10
 # thresholds of the accumulated precision / recall / IoU curve ("by_threshold"): where a class's
 # IoU would peak, and what the fixed 0.5 of OPV2V scoring trades between precision and recall

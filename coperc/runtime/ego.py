@@ -28,14 +28,14 @@ import torch
 from coperc.comm.channel import Channel, ChannelConfig
 from coperc.comm.wire import Message
 from coperc.config import FEATURE_LEVEL, Scenario
-from coperc.eval.evaluate import CLASS_NAMES, finite_or_none
+from coperc.eval.evaluate import finite_or_none
 from coperc.eval.metrics import IoUAccumulator
 from coperc.eval.results import ResultRow
 from coperc.fusion import AgentFeatures, AgentMaps, FusionInput, FusionStrategy
 from coperc.geometry import BevGrid, invert, pose_matrix
 from coperc.models.config import NUM_CLASSES
 from coperc.runtime.sweep import LinkSetting, LinkSweep
-from coperc.sim.bev import bev_ground_truth
+from coperc.sim.bev import CLASS_NAMES, bev_ground_truth
 from coperc.sim.world import WorldFrame
 
 MAX_AGE_S = 1.0  # older messages are not fused: a second-old map is more wrong than useful
