@@ -20,8 +20,12 @@
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 13 --out runs/tvb-s11-seed13
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s11-seed13/best.pt \
 #       --seed 15 --out runs/tvb-s12-seed15
-# A thirteenth, from the shipped twelfth, was measured and not shipped (checkpoints/tvb-next.pt):
+# The thirteenth, from the shipped twelfth, the fourteenth from it, and the fifteenth (shipped) from that:
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 19 --out runs/tvb-s13-seed19
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s13-seed19/best.pt \
+#       --seed 21 --out runs/tvb-s14-seed21
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s14-seed21/best.pt \
+#       --seed 24 --out runs/tvb-s15-seed24
 kind: tvb
 preset: tvb
 model:
