@@ -26,6 +26,8 @@
 #       --seed 21 --out runs/tvb-s14-seed21
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s14-seed21/best.pt \
 #       --seed 24 --out runs/tvb-s15-seed24
+# A sixteenth, from the shipped fifteenth, was measured and not shipped (checkpoints/tvb-next.pt):
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 25 --out runs/tvb-s16-seed25
 kind: tvb
 preset: tvb
 model:
