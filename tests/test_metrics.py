@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from coperc.eval.evaluate import SWEPT_THRESHOLDS, Scores
+from coperc.eval.evaluate import SWEPT_THRESHOLDS, Scores, scenario_of
 from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, confusion, confusion_by_threshold,
                                  expected_calibration_error, generalised_energy_distance, iou_from_counts)
 
@@ -122,3 +122,10 @@ def test_threshold_curve_against_brute_force():
         assert curve["iou_cvt"][name][SWEPT_THRESHOLDS.index(0.5)] == pytest.approx(summary["iou_cvt"][name])
         assert np.all(np.diff(curve["recall"][name]) <= 0)      # a higher threshold never finds more
 
+
+
+def test_scenario_of_a_sample_is_its_folder_before_the_seed():
+    assert scenario_of("roundabout_seed12002_part0001/3/000010") == "roundabout"
+    assert scenario_of("intersection_seed11005/0/000000") == "intersection"
+    assert scenario_of("my_highway_seed7/1/000002") == "my_highway"      # underscores in the name survive
+    assert scenario_of("hand-made/0/000000") == "hand-made"              # not written by coperc dataset

@@ -54,6 +54,10 @@ def test_train_writes_logs_checkpoints_and_resumes(tiny_data, tiny_model, tmp_pa
     (weather, part), = figures["by_weather"].items()
     assert weather.split(", ")[0] in ("day", "dusk", "night") and weather.split(", ")[1] in ("dry", "rain")
     assert part["frames"] == figures["frames"] and part["iou_opv2v"] == pytest.approx(figures["iou_opv2v"], nan_ok=True)
+    # ... and one scenario, named by its folders
+    (scenario, part), = figures["by_scenario"].items()
+    assert all(name.startswith(f"{scenario}_seed") for name in figures["per_frame"]["names"])
+    assert part["frames"] == figures["frames"] and part["ece"] == pytest.approx(figures["ece"])
     assert len(list(pictures.glob("*.png"))) == 1
     # per frame: a name and (tp, fp, fn) per class, summing to the accumulated figures
     counts = np.array(figures["per_frame"]["counts"])

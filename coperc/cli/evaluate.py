@@ -86,8 +86,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
                 best, at = max(known)
                 peaks.append(f"{name} {best:.3f} at {at:g}")
         print("  accumulated IoU at its best threshold: " + ", ".join(peaks) + " (by_threshold in the JSON)")
-        for weather, part in figures.get("by_weather", {}).items():
-            print(f"  {weather} ({part['frames']} frames): per-frame " + ", ".join(
+        scenarios = figures.get("by_scenario", {})
+        parts = {**(scenarios if len(scenarios) > 1 else {}), **figures.get("by_weather", {})}
+        for label, part in parts.items():
+            print(f"  {label} ({part['frames']} frames): per-frame " + ", ".join(
                 f"{k} {v:.3f}" for k, v in part["iou_opv2v"].items() if v is not None) + f"; ECE {part['ece']:.4f}")
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)

@@ -157,13 +157,17 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
 
     "per_frame" holds each frame's name and confusion counts ("names" (F,), "counts" (F, 3, 3) of
     true positives, false positives, false negatives per class), for paired comparisons
-    (coperc.eval.compare). Where the split's files record the weather, "by_weather" holds the
-    same figures for each weather ("night, rain", ...) alone."""
+    (coperc.eval.compare). "by_scenario" holds the same figures for each scenario of the split
+    ("intersection", "highway", ...) alone, and, where the split's files record the weather,
+    "by_weather" for each weather ("night, rain", ...) alone."""
     model.eval()
     generator = torch.Generator(device=device).manual_seed(seed)
     scores = Scores()
-    weather = getattr(split, "weather", None) or [None] * len(split)
-    by_weather = {label: Scores() for label in sorted({w for w in weather if w is not None})}
+    # each sample's label under each grouping (None: the sample is in no group of it)
+    labels = {"by_scenario": [scenario_of(name) for name in split.names],
+              "by_weather": getattr(split, "weather", None) or [None] * len(split)}
+    groups = {key: {label: Scores() for label in sorted({x for x in values if x is not None})}
+              for key, values in labels.items()}
     starts = range(0, len(split), batch_size)
     for start in progress(starts, len(starts), label_text, unit="batches"):
         index = torch.arange(start, min(start + batch_size, len(split)))
@@ -175,14 +179,22 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
         for b, sample in enumerate(index.tolist()):
             frame = scores.measure(fused[b], cands[b], target[b], diversity, visibility[b], spread[b])
             scores.add_measured(frame)
-            if weather[sample] is not None:
-                by_weather[weather[sample]].add_measured(frame)
+            for key, values in labels.items():
+                if values[sample] is not None:
+                    groups[key][values[sample]].add_measured(frame)
     summary = scores.summary()
     # what `coperc compare` pairs: each frame's name and its (class, tp / fp / fn) counts
     summary["per_frame"] = {"names": list(split.names), "counts": np.stack(scores.iou.frame_counts).tolist()}
-    if by_weather:
-        summary["by_weather"] = {label: part.summary() for label, part in by_weather.items()}
+    for key, by_label in groups.items():
+        if by_label:
+            summary[key] = {label: part.summary() for label, part in by_label.items()}
     return summary
+
+
+def scenario_of(sample_name: str) -> str:
+    """The scenario of a sample named "<folder>/<cav>/<timestamp>", its folder being what
+    `coperc dataset` writes ("roundabout_seed12002_part0001" -> "roundabout")."""
+    return sample_name.split("/", 1)[0].split("_seed", 1)[0]
 
 
 def _heat(values: np.ndarray, top: float) -> np.ndarray:
