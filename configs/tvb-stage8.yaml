@@ -26,8 +26,11 @@
 #       --seed 21 --out runs/tvb-s14-seed21
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s14-seed21/best.pt \
 #       --seed 24 --out runs/tvb-s15-seed24
-# A sixteenth, from the shipped fifteenth, was measured and not shipped (checkpoints/tvb-next.pt):
+# A sixteenth, from the shipped fifteenth, and a seventeenth from it were measured and not shipped
+# (checkpoints/tvb-next.pt is the seventeenth):
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 25 --out runs/tvb-s16-seed25
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s16-seed25/best.pt \
+#       --seed 28 --out runs/tvb-s17-seed28
 kind: tvb
 preset: tvb
 model:
