@@ -123,7 +123,6 @@ def test_threshold_curve_against_brute_force():
         assert np.all(np.diff(curve["recall"][name]) <= 0)      # a higher threshold never finds more
 
 
-
 def test_scenario_of_a_sample_is_its_folder_before_the_seed():
     assert scenario_of("roundabout_seed12002_part0001/3/000010") == "roundabout"
     assert scenario_of("intersection_seed11005/0/000000") == "intersection"

@@ -51,6 +51,18 @@ def cav_folder_name(cav_id: int) -> str:
     return f"{cav_id:0{CAV_FOLDER_DIGITS}d}"
 
 
+def scenario_folder_base(scenario: str, seed: int) -> str:
+    """Folder of a scenario's first run of frames at one traffic seed: `<scenario>_seed<S>`
+    (`scenario_part_name` names the later ones; `scenario_of_folder` reads the scenario back)."""
+    return f"{scenario}_seed{seed}"
+
+
+def scenario_of_folder(folder: str) -> str:
+    """The scenario of a folder named by `scenario_folder_base` or `scenario_part_name`
+    ("roundabout_seed12002_part0001" -> "roundabout"); any other name is returned whole."""
+    return folder.split("_seed", 1)[0]
+
+
 def scenario_part_name(base: str, part: int) -> str:
     """Folder of the `part`-th (from 0) run of frames with one fixed set of CAVs in a scenario:
     `base` for the first, then `<base>_part0001`, `<base>_part0002`, ... (sorted as written)."""

@@ -17,7 +17,7 @@ from pathlib import Path
 import yaml
 
 from coperc.config import Scenario
-from coperc.data.layout import scenario_part_name
+from coperc.data.layout import scenario_folder_base, scenario_part_name
 from coperc.data.splits import split_seed
 from coperc.data.writer import write_frame, write_protocol
 from coperc.progress import progress
@@ -47,7 +47,7 @@ def record_split(scenario: Scenario, out: str | Path, split: str, frames: int, *
     """
     seed = split_seed(scenario.seed, split) if seed is None else seed
     scenario = dataclasses.replace(scenario, seed=seed)
-    base = f"{scenario.name}_seed{seed}"
+    base = scenario_folder_base(scenario.name, seed)
     total = frames * stride
     world, sensors = World(scenario), Sensors(scenario)
     folders: list[str] = []

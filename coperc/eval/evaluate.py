@@ -14,6 +14,7 @@ import numpy as np
 import torch
 
 from coperc.data.groups import GroupsInMemory
+from coperc.data.layout import scenario_of_folder
 from coperc.data.memory import SplitInMemory
 from coperc.eval.metrics import (ErrorDetector, IoUAccumulator, calibration_histogram, confusion_by_threshold,
                                  ece_from_histogram, generalised_energy_distance)
@@ -192,9 +193,8 @@ def evaluate(model: torch.nn.Module, split: SplitInMemory | GroupsInMemory, *, s
 
 
 def scenario_of(sample_name: str) -> str:
-    """The scenario of a sample named "<folder>/<cav>/<timestamp>", its folder being what
-    `coperc dataset` writes ("roundabout_seed12002_part0001" -> "roundabout")."""
-    return sample_name.split("/", 1)[0].split("_seed", 1)[0]
+    """The scenario of a sample named "<folder>/<cav>/<timestamp>" (`coperc.data.layout.scenario_of_folder`)."""
+    return scenario_of_folder(sample_name.split("/", 1)[0])
 
 
 def _heat(values: np.ndarray, top: float) -> np.ndarray:
