@@ -39,6 +39,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                        help="read and encode the groups anew, writing no cache")
     p.set_defaults(run=cmd_train)
 
+    p = subparsers.add_parser("average", help="average the weights of checkpoints trained from one start",
+                              description="Write to OUT the mean of the weights of two or more checkpoints "
+                                          "(a model soup): runs of one training stage from one start that "
+                                          "differ only in --seed. Their mean is usually at least as good on "
+                                          "held-out data as the best of them (docs/model-card.md measures "
+                                          "it); score it with `coperc eval` before you ship it. The "
+                                          "checkpoints must hold one model: kind, config, fusion and frozen "
+                                          "base.")
+    p.add_argument("checkpoints", nargs="+", metavar="CHECKPOINT", help="the checkpoints to average (two or more)")
+    p.add_argument("--out", required=True, help="the checkpoint to write")
+    p.set_defaults(run=cmd_average)
+
 
 def cmd_train(args: argparse.Namespace) -> int:
     """Train TVB, the CVT baseline or a cooperative TVB (--fusion) on an OPV2V-layout dataset."""
@@ -52,4 +64,13 @@ def cmd_train(args: argparse.Namespace) -> int:
     iou = best.get("iou_cvt", {})
     print(f"best validation step {best.get('step')}: IoU " + ", ".join(
         f"{k} {v:.3f}" for k, v in iou.items() if v is not None) + f"; weights in {Path(args.out) / 'best.pt'}")
+    return 0
+
+
+def cmd_average(args: argparse.Namespace) -> int:
+    """Average the weights of checkpoints trained from one start into --out."""
+    from coperc.models.average import average_checkpoints
+
+    average_checkpoints(args.checkpoints, args.out)
+    print(f"wrote {args.out}: the mean of {len(args.checkpoints)} checkpoints")
     return 0

@@ -197,16 +197,23 @@ def load_cooperative(path: str | Path, fusion: str, base: TVB, base_name: str) -
     return model
 
 
-def _load_frozen_parts(path: Path, model: nn.Module, base: Any, map_location: str | torch.device) -> None:
-    """Fill the frozen parts of `model` from the base checkpoint `extra["base"]` names."""
-    if (not isinstance(base, dict) or not isinstance(base.get("path"), str) or not isinstance(base.get("sha256"), str)
-            or not isinstance(base.get("parts"), list) or not all(p in TVB_PARTS for p in base["parts"])):
-        raise CheckpointError(f"{path}: extra['base'] must be {{path, sha256, parts (TVB parts)}}, got {base!r}")
+def base_file(path: Path, base: dict[str, Any]) -> Path:
+    """The file the frozen parts of checkpoint `path` come from (`extra["base"]` names it): its
+    stored path relative to `path`'s folder, else a file of that name beside `path`."""
     candidates = [path.parent / base["path"], path.parent / Path(base["path"]).name]
     found = next((c for c in candidates if c.is_file()), None)
     if found is None:
         raise CheckpointError(f"{path}: its frozen parts {base['parts']} come from {base['path']} "
                               f"(relative to {path.parent}), which is not there, nor beside it")
+    return found
+
+
+def _load_frozen_parts(path: Path, model: nn.Module, base: Any, map_location: str | torch.device) -> None:
+    """Fill the frozen parts of `model` from the base checkpoint `extra["base"]` names."""
+    if (not isinstance(base, dict) or not isinstance(base.get("path"), str) or not isinstance(base.get("sha256"), str)
+            or not isinstance(base.get("parts"), list) or not all(p in TVB_PARTS for p in base["parts"])):
+        raise CheckpointError(f"{path}: extra['base'] must be {{path, sha256, parts (TVB parts)}}, got {base!r}")
+    found = base_file(path, base)
     sha256 = file_sha256(found)
     if sha256 != base["sha256"]:
         raise CheckpointError(f"{path}: its frozen parts come from {found}, but that file has changed since "
