@@ -40,6 +40,7 @@ from coperc.runtime import protocol
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
 # what a run writes into its folder: `--force` removes these and nothing else
 RESOLVED_SCENARIO = "scenario.yaml"
+EGO_STOP_GRACE_S = 30.0
 RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs", RESOLVED_SCENARIO)
 
 
@@ -54,6 +55,7 @@ class Agent:
     name: str
     process: subprocess.Popen
     log: Path
+    grace_s: float = 5.0    # how long it may take to exit once terminated, before it is killed
 
 
 def checkpoint_of(scenario: Scenario) -> Path:
@@ -142,15 +144,15 @@ def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | 
     return Agent(name, process, log)
 
 
-def stop_all(agents: list[Agent], grace_s: float = 5.0) -> None:
-    """Terminate every agent still running: SIGTERM, then SIGKILL after `grace_s`."""
+def stop_all(agents: list[Agent]) -> None:
+    """Terminate every agent still running: SIGTERM, then SIGKILL after its `grace_s`."""
     for agent in agents:
         if agent.process.poll() is None:
             agent.process.terminate()
-    deadline = time.monotonic() + grace_s
+    started = time.monotonic()
     for agent in agents:
         try:
-            agent.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            agent.process.wait(timeout=max(0.0, started + agent.grace_s - time.monotonic()))
         except subprocess.TimeoutExpired:
             agent.process.kill()
             agent.process.wait()
@@ -232,6 +234,9 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
                                  secret))
         ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out),
                                                                   "--scenario-file", scenario_path], logs, secret)
+        # a terminated ego writes the report of the frames scored so far; on a loaded machine that
+        # (the plots above all) takes longer than the other agents need to exit
+        ego.grace_s = EGO_STOP_GRACE_S
         agents.append(ego)
         _watch(watcher, run_id, agents, ego, frames, on_progress, secret)
     except KeyboardInterrupt:
