@@ -20,17 +20,24 @@
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 13 --out runs/tvb-s11-seed13
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s11-seed13/best.pt \
 #       --seed 15 --out runs/tvb-s12-seed15
-# The thirteenth, from the shipped twelfth, the fourteenth from it, and the fifteenth (shipped) from that:
+# The thirteenth, from the shipped twelfth, the fourteenth from it, and the fifteenth (shipped until the
+# eighteenth) from that:
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 19 --out runs/tvb-s13-seed19
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s13-seed19/best.pt \
 #       --seed 21 --out runs/tvb-s14-seed21
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s14-seed21/best.pt \
 #       --seed 24 --out runs/tvb-s15-seed24
-# A sixteenth, from the shipped fifteenth, and a seventeenth from it were measured and not shipped
-# (checkpoints/tvb-next.pt is the seventeenth):
+# The sixteenth, from the shipped fifteenth, the seventeenth from it in two seeds, and the mean of
+# those three (`coperc average`, docs/model-card.md, "Weight averaging"):
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 25 --out runs/tvb-s16-seed25
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/tvb-s16-seed25/best.pt \
-#       --seed 28 --out runs/tvb-s17-seed28
+#       --seed 27 --out runs/tvb-s17-seed27                                            # and --seed 28
+#   coperc average runs/tvb-s16-seed25/best.pt runs/tvb-s17-seed27/best.pt runs/tvb-s17-seed28/best.pt \
+#       --out runs/soup17/best.pt
+# The eighteenth (shipped) from that mean, in two seeds, and their mean:
+#   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/soup17/best.pt \
+#       --seed 29 --out runs/tvb-s18-seed29                                            # and --seed 30
+#   coperc average runs/tvb-s18-seed29/best.pt runs/tvb-s18-seed30/best.pt --out runs/soup18/best.pt
 kind: tvb
 preset: tvb
 model:
