@@ -40,8 +40,10 @@ from coperc.runtime import protocol
 DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
 # what a run writes into its folder: `--force` removes these and nothing else
 RESOLVED_SCENARIO = "scenario.yaml"
-EGO_STOP_GRACE_S = 30.0
 RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs", RESOLVED_SCENARIO)
+# a terminated ego writes the report of the frames scored so far; on a loaded machine that (the
+# plots above all) takes longer than the other agents need to exit
+EGO_STOP_GRACE_S = 30.0
 
 
 class RunError(CopercError, RuntimeError):
@@ -132,7 +134,8 @@ def write_resolved_scenario(scenario: Scenario, path: Path, given: str) -> Path:
     return write_text_atomic(path, header + yaml.safe_dump(doc, sort_keys=False, allow_unicode=True))
 
 
-def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | None) -> Agent:
+def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | None,
+           grace_s: float = 5.0) -> Agent:
     log = logs / f"{name}.log"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop(SECRET_ENV, None)
@@ -141,7 +144,7 @@ def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | 
     with log.open("w") as handle:
         process = subprocess.Popen([sys.executable, "-m", module, *argv], stdout=handle, stderr=subprocess.STDOUT,
                                    env=env, start_new_session=True)
-    return Agent(name, process, log)
+    return Agent(name, process, log, grace_s)
 
 
 def stop_all(agents: list[Agent]) -> None:
@@ -233,10 +236,8 @@ def run(scenario: Scenario, scenario_path: str, out: Path, frames: int, connect:
                                  common + member_where + ["--slot", str(slot), "--checkpoint", str(checkpoint)], logs,
                                  secret))
         ego = _spawn("ego", "agents.ego", common + member_where + ["--checkpoint", str(checkpoint), "--out", str(out),
-                                                                  "--scenario-file", scenario_path], logs, secret)
-        # a terminated ego writes the report of the frames scored so far; on a loaded machine that
-        # (the plots above all) takes longer than the other agents need to exit
-        ego.grace_s = EGO_STOP_GRACE_S
+                                                                  "--scenario-file", scenario_path], logs, secret,
+                     grace_s=EGO_STOP_GRACE_S)
         agents.append(ego)
         _watch(watcher, run_id, agents, ego, frames, on_progress, secret)
     except KeyboardInterrupt:
