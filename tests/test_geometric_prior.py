@@ -155,3 +155,42 @@ def test_the_prior_is_a_switch_and_its_settings_are_checked():
         ModelConfig(pillar_heights=())
     with pytest.raises(ValueError, match="attend_strides"):
         ModelConfig(attend_strides=(2,))
+
+
+def test_sampling_at_the_projections_matches_grid_sample_including_the_edges():
+    from coperc.models.attention import _bilinear_at
+
+    torch.manual_seed(1)
+    maps = torch.randn(3, 5, 6, 8)                                   # 3 maps of 6x8 cells for a 96x128 image
+    # points anywhere in [0, W] x [0, H], the image's edges and corners among them
+    pixels = torch.rand(200, 2) * torch.tensor([float(W), float(H)])
+    pixels[:4] = torch.tensor([[0.0, 0.0], [float(W), float(H)], [0.0, float(H)], [3.0, float(H)]])
+    which = torch.randint(0, 3, (200,))
+    got = _bilinear_at(maps, which, pixels, (H, W))
+    grid = (pixels * torch.tensor([2.0 / W, 2.0 / H]) - 1.0).view(200, 1, 1, 2)
+    want = torch.nn.functional.grid_sample(maps[which], grid, mode="bilinear", padding_mode="zeros",
+                                           align_corners=False).view(200, 5)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+
+
+def test_a_batch_gives_each_frame_what_it_gives_alone():
+    layer = _layer(heights=(0.0, 1.0))
+    first, second = _views(_front_camera(), _front_camera(yaw=0.6)), _views(_front_camera(yaw=2.0), _front_camera())
+    both = Views(torch.cat([first.intrinsics, second.intrinsics]), torch.cat([first.cam_to_ego, second.cam_to_ego]),
+                 (H, W), metres=32.0)
+    cells = torch.tensor([[12.0, 2.0], [9.0, 6.0], [-30.0, 0.0], [-8.0, -9.0]])
+    x, features = torch.randn(2, 4, 16), torch.randn(2, 2, 8, H // 4, W // 4)
+    with torch.no_grad():
+        batched = layer(x, features, cells, both)
+        alone = torch.cat([layer(x[:1], features[:1], cells, first), layer(x[1:], features[1:], cells, second)])
+    torch.testing.assert_close(batched, alone, atol=1e-5, rtol=1e-5)
+
+
+def test_the_layer_gradients_agree_with_finite_differences():
+    layer = _layer(heights=(0.0, 1.0)).double()
+    views = _views(_front_camera(), _front_camera(yaw=0.6))
+    views = Views(views.intrinsics.double(), views.cam_to_ego.double(), (H, W), metres=32.0)
+    cells = torch.tensor([[12.0, 2.0], [9.0, 6.0], [-30.0, 0.0]], dtype=torch.float64)
+    x = torch.randn(1, 3, 16, dtype=torch.float64, requires_grad=True)
+    features = torch.randn(1, 2, 8, H // 16, W // 16, dtype=torch.float64, requires_grad=True)
+    assert torch.autograd.gradcheck(lambda a, f: layer(a, f, cells, views), (x, features), atol=1e-5)

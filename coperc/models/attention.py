@@ -88,8 +88,9 @@ class ProjectedCrossViewAttention(nn.Module):
     """Multi-head attention from each BEV query to the features at its pillar's projections, + residual and MLP.
 
     Written for CPU cost: the key and value 1x1 projections run on the (small) feature maps before
-    sampling, and every per-point tensor keeps grid_sample's (B, N, D, Q, Z) layout, so nothing
-    of size Q x cameras x heights x D is permuted or normalised.
+    sampling, and only the (camera, point) pairs that a camera sees are sampled and scored (with
+    the default rig a quarter of them): the rest would get a weight of exactly 0. The softmax over
+    a cell's pairs runs as scatter reductions over the pairs' cell index.
     """
 
     def __init__(self, dim: int, heads: int, feature_channels: int, mlp_ratio: int,
@@ -119,33 +120,56 @@ class ProjectedCrossViewAttention(nn.Module):
         points = torch.cat([bev_xy[:, None].expand(-1, z_count, -1),
                             heights[None, :, None].expand(q_len, -1, -1)], dim=-1).reshape(-1, 3)  # (Q Z, 3)
         pixels, _, visible = project_to_cameras(points, views)
-
-        # grid_sample with align_corners=False puts -1 and +1 at the image's outer edges, 0 and W in
-        # continuous pixel coordinates, whatever the feature map's stride
-        h, w = views.image_hw
-        scale = torch.tensor([2.0 / w, 2.0 / h], dtype=pixels.dtype, device=pixels.device)
-        grid = (pixels * scale - 1.0).flatten(0, 1)[:, None]             # (B N, 1, Q Z, 2)
-        flat = features.flatten(0, 1)
-
-        def sample(maps: torch.Tensor) -> torch.Tensor:  # (B N, D, hf, wf) -> (B, N, heads, dh, Q, Z)
-            out = F.grid_sample(maps, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
-            return out.view(b, n, heads, dh, q_len, z_count)
+        # Only the (camera, point) pairs a camera sees take part (about a quarter of them with the
+        # default rig); an unseen pair's weight would be exactly 0, so leaving it out changes nothing.
+        bi, ni, pi = visible.nonzero(as_tuple=True)                            # M pairs
+        qi = torch.div(pi, z_count, rounding_mode="floor")                     # the query cell of each pair
+        cell = bi * q_len + qi                                                 # its (frame, cell) row
 
         cam = self.cam_embed(views.centres / views.metres)[:, :, None]             # (B, N, 1, D)
         query_pos = F.normalize(self.bev_embed(bev_xy / views.metres) - cam, dim=-1)  # (B, N, Q, D)
         q = self.to_q(self.norm_q(query_pos + x[:, None])) * dh ** -0.5             # (B, N, Q, D)
-        q = q.view(b, n, q_len, heads, dh).permute(0, 1, 3, 4, 2)[..., None]     # (B, N, heads, dh, Q, 1)
-        keys, vals = sample(self.key_proj(flat)), sample(self.val_proj(flat))
-        height_term = torch.einsum("bnhdq,zhd->bnhqz", q[..., 0], self.height_embed.view(z_count, heads, dh))
-        logits = (q * keys).sum(dim=3) + height_term                                # (B, N, heads, Q, Z)
-        mask = visible.view(b, n, 1, q_len, z_count)
-        logits = logits.masked_fill(~mask, float("-inf"))
+        q = q.view(b * n * q_len, dim)[(bi * n + ni) * q_len + qi]                    # (M, D)
+
+        flat = features.flatten(0, 1)
+        maps = torch.cat([self.key_proj(flat), self.val_proj(flat)], dim=1)        # (B N, 2D, hf, wf)
+        sampled = _bilinear_at(maps, bi * n + ni, pixels[bi, ni, pi], views.image_hw)  # (M, 2D)
+        keys = sampled[:, :dim] + self.height_embed[pi % z_count]                  # which point of the pillar
+        vals = sampled[:, dim:].view(-1, heads, dh)
+        logits = (q * keys).view(-1, heads, dh).sum(dim=-1)                       # (M, heads)
         # one softmax over every (camera, height) key of the cell; a cell no camera sees attends to
         # nothing and keeps its query (the residual below)
-        peak = logits.detach().amax(dim=(1, 4), keepdim=True).clamp_min(-1e4)
-        weights = (logits - peak).exp()
-        total = weights.sum(dim=(1, 4), keepdim=True).clamp_min(1e-12)
-        out = ((weights / total)[:, :, :, None] * vals).sum(dim=(1, 5))            # (B, heads, dh, Q)
-        z = x + self.proj(out.reshape(b, dim, q_len).transpose(1, 2))
+        peak = logits.new_full((b * q_len, heads), -1e4).scatter_reduce_(
+            0, cell[:, None].expand(-1, heads), logits.detach(), "amax")           # for exp's range only
+        weights = (logits - peak[cell]).exp()
+        total = weights.new_zeros(b * q_len, heads).index_add(0, cell, weights).clamp_min(1e-12)
+        out = vals.new_zeros(b * q_len, heads, dh).index_add(0, cell, weights[..., None] * vals)
+        out = out / total[..., None]
+        z = x + self.proj(out.view(b, q_len, dim))
         z = z + self.mlp(self.norm_mlp(z))
         return self.norm_out(z)
+
+
+def _bilinear_at(maps: torch.Tensor, map_index: torch.Tensor, pixels: torch.Tensor,
+                 image_hw: tuple[int, int]) -> torch.Tensor:
+    """Bilinear samples of channel-first maps (L, C, hf, wf) at points: (M, C), one per point.
+
+    Point m reads map `map_index[m]` at continuous image coordinates pixels[m] = (u, v), the image
+    spanning [0, W] x [0, H] whatever the maps' stride. Taps outside the map count as 0: the values
+    of F.grid_sample(mode="bilinear", padding_mode="zeros", align_corners=False). Written as one
+    embedding_bag over the maps' channel-last rows (four taps per point, the bilinear weights as
+    per-sample weights): for a few thousand scattered points that fused gather costs a small
+    fraction of grid_sample's per-channel loop, or of four separate gathers.
+    """
+    count, channels, hf, wf = maps.shape
+    h, w = image_hw
+    table = maps.flatten(2).transpose(1, 2).reshape(count * hf * wf, channels)   # channel-last rows
+    fx, fy = pixels[:, 0] * (wf / w) - 0.5, pixels[:, 1] * (hf / h) - 0.5        # feature-cell coordinates
+    x0, y0 = fx.floor(), fy.floor()
+    ax, ay = fx - x0, fy - y0
+    col = x0.long()[:, None] + torch.tensor([0, 1, 0, 1], device=pixels.device)   # taps (y0,x0) (y0,x1) (y1,x0) (y1,x1)
+    row = y0.long()[:, None] + torch.tensor([0, 0, 1, 1], device=pixels.device)
+    weight = torch.stack([(1 - ay) * (1 - ax), (1 - ay) * ax, ay * (1 - ax), ay * ax], dim=1)
+    inside = (col >= 0) & (col < wf) & (row >= 0) & (row < hf)
+    index = map_index[:, None] * (hf * wf) + row.clamp(0, hf - 1) * wf + col.clamp(0, wf - 1)
+    return F.embedding_bag(index, table, per_sample_weights=weight * inside, mode="sum")
