@@ -10,6 +10,7 @@ from x. At inference z is drawn from the prior and no flow runs.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 
 import torch
@@ -115,9 +116,12 @@ class ConditionalPlanarFlow(nn.Module):
         self.base = nn.Parameter(torch.cat([torch.zeros(steps, latent_dim),
                                             torch.randn(steps, latent_dim) / math.sqrt(latent_dim),
                                             torch.zeros(steps, 1)], dim=1))
-        self.amortise = nn.Linear(cond_dim, steps * per_step)
-        nn.init.normal_(self.amortise.weight, std=0.01)
-        nn.init.zeros_(self.amortise.bias)
+        with warnings.catch_warnings():
+            # K = 0 (the flow-free ablation) gives a zero-size layer, whose init torch calls a no-op
+            warnings.filterwarnings("ignore", "Initializing zero-element tensors is a no-op")
+            self.amortise = nn.Linear(cond_dim, steps * per_step)
+            nn.init.normal_(self.amortise.weight, std=0.01)
+            nn.init.zeros_(self.amortise.bias)
 
     def forward(self, z0: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """z0 (B, S, D), cond (B, Cc) -> (zK (B, S, D), sum_k log|det J_k| (B, S)). K = 0 is the identity."""
