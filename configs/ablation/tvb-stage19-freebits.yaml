@@ -2,11 +2,12 @@
 # bits against posterior collapse: no KL gradient while the batch's KL estimate is below half a
 # nat, so the reconstruction through the posterior may put information in the latent that the
 # prior must then learn to spread where the scene is uncertain. The shipped TVB's KL is about
-# 0.01 nats; two seeds of this, stopped halfway, are in docs/model-card.md ("Free bits from the
-# shipped TVB").
+# 0.01 nats. Result, two seeds, each beside a control run of configs/tvb-stage8.yaml with the same
+# seed (docs/model-card.md, "Nineteenth stage and free bits"): KL 0.03 to 0.11 nats, the
+# candidates' spread and IoU the control's. Not kept.
 #
-#   coperc train --config configs/ablation/tvb-stage19-freebits.yaml --data data/v3 --out runs/tvb-s19-freebits-seed31
-#   coperc train --config configs/ablation/tvb-stage19-freebits.yaml --data data/v3 --seed 32 --out runs/tvb-s19-freebits-seed32
+#   coperc train --config configs/ablation/tvb-stage19-freebits.yaml --data data/v3 --out runs/fb-seed31
+#   coperc train --config configs/ablation/tvb-stage19-freebits.yaml --data data/v3 --seed 32 --out runs/fb-seed32
 kind: tvb
 preset: tvb
 model:
