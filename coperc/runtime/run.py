@@ -41,8 +41,9 @@ DEFAULT_CHECKPOINT = WEIGHTS_DIR / "tvb.pt"
 # what a run writes into its folder: `--force` removes these and nothing else
 RESOLVED_SCENARIO = "scenario.yaml"
 RUN_FILES = ("report.md", "results.json", "results.csv", "plots", "pictures", "logs", RESOLVED_SCENARIO)
-# a terminated ego writes the report of the frames scored so far; on a loaded machine that (the
-# plots above all) takes longer than the other agents need to exit
+# how long a terminated agent may take to exit before it is killed; the ego gets longer, as it writes
+# the report of the frames scored so far, which on a loaded machine (the plots above all) takes more
+AGENT_STOP_GRACE_S = 5.0
 EGO_STOP_GRACE_S = 30.0
 
 
@@ -57,7 +58,7 @@ class Agent:
     name: str
     process: subprocess.Popen
     log: Path
-    grace_s: float = 5.0    # how long it may take to exit once terminated, before it is killed
+    grace_s: float = AGENT_STOP_GRACE_S
 
 
 def checkpoint_of(scenario: Scenario) -> Path:
@@ -135,7 +136,7 @@ def write_resolved_scenario(scenario: Scenario, path: Path, given: str) -> Path:
 
 
 def _spawn(name: str, module: str, argv: list[str], logs: Path, secret: bytes | None,
-           grace_s: float = 5.0) -> Agent:
+           grace_s: float = AGENT_STOP_GRACE_S) -> Agent:
     log = logs / f"{name}.log"
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     env.pop(SECRET_ENV, None)
