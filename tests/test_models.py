@@ -12,8 +12,8 @@ import torch.nn.functional as F
 
 from coperc.config import load_scenario
 from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, load, save
-from coperc.models.cflow import (ConditionalPlanarFlow, gaussian_kl, gaussian_log_prob, gaussian_sample,
-                                 planar_reparameterise, planar_step)
+from coperc.models.cflow import (ConditionalPlanarFlow, LatentEncoder, gaussian_kl, gaussian_log_prob,
+                                 gaussian_sample, planar_reparameterise, planar_step)
 from coperc.models.baf import BevAttentionFusion
 from coperc.models.head import CoarseLatentHead, LatentHead, bilinear_matrix
 from coperc.models.losses import kl_terms
@@ -166,6 +166,8 @@ ABLATIONS = {
     "visibility": {"use_visibility": True, "kl_warmup_steps": 10, "free_nats": 0.5},
     "unet_decoder": {"decoder_over_prior": True},   # the paper's decoder (the preset has CVT's)
     "per_cell_head": {"latent_stride": 1, "baf_per_candidate": True},  # the paper's head and BAF
+    "spatial_latent": {"spatial_latent": True, "latent_channels": (8, 8)},  # z per cell of a 4x4 grid
+    "spatial_per_cell_head": {"spatial_latent": True, "latent_channels": (8, 8), "latent_stride": 1},
 }
 
 
@@ -231,20 +233,30 @@ def test_cvt_shapes(mode):
 
 # --- the per-sample parts against brute-force references ---------------------------------------
 
+def _latent_over_grid(z: torch.Tensor, n: int) -> torch.Tensor:
+    """Sample n's latent on the 6 x 4 grid, channel-first, the obvious way: tiled, or a map resized."""
+    if z.ndim == 3:
+        return z[:, n, :, None, None].expand(-1, -1, 6, 4)
+    return F.interpolate(z[:, n].permute(0, 3, 1, 2), size=(6, 4), mode="bilinear", align_corners=False)
+
+
 @pytest.mark.parametrize("layers", [0, 2])
-def test_latent_head_equals_convs_over_features_and_tiled_z(layers):
+@pytest.mark.parametrize("latent", ["scene", "map", "coarse_map"])
+def test_latent_head_equals_convs_over_features_and_tiled_z(layers, latent):
     torch.manual_seed(0)
     head = LatentHead(in_channels=5, latent_dim=3, hidden=7, layers=layers).double()
     head.chunk = 10   # several cell chunks, one of them partial (6 x 4 = 24 cells)
     features = torch.randn(2, 5, 6, 4, dtype=torch.float64, requires_grad=True)
-    z = torch.randn(2, 4, 3, dtype=torch.float64, requires_grad=True)
+    # one z per sample, a latent map on the head's grid, or a coarser map the head resizes
+    z_shape = {"scene": (2, 4, 3), "map": (2, 4, 6, 4, 3), "coarse_map": (2, 4, 3, 2, 3)}[latent]
+    z = torch.randn(z_shape, dtype=torch.float64, requires_grad=True)
     out = head(features, z)
     assert out.shape == (2, 4, 3, 6, 4)
-    # reference: the concatenation [features, z tiled over H x W] through 1x1 convs, sample by sample
+    # reference: the concatenation [features, z over H x W] through 1x1 convs, sample by sample
     weight = torch.cat([head.features.weight, head.latent.weight], dim=1)[..., None, None]
     reference = []
     for n in range(4):
-        tiled = z[:, n, :, None, None].expand(-1, -1, 6, 4)
+        tiled = _latent_over_grid(z, n)
         h = torch.relu(F.conv2d(torch.cat([features, tiled], dim=1), weight, head.features.bias))
         for layer in head.hidden:
             h = torch.relu(F.conv2d(h, layer.weight[..., None, None], layer.bias))
@@ -313,6 +325,54 @@ def test_coarse_head_is_the_mean_mlp_plus_an_upsampled_residual_per_sample():
     inputs = [features, *head.parameters()]
     torch.testing.assert_close(torch.autograd.grad(out, inputs, upstream),
                                torch.autograd.grad(expected, inputs, upstream))
+
+
+def test_a_spatial_latent_cell_moves_only_the_candidates_near_it():
+    torch.manual_seed(0)
+    head = CoarseLatentHead(in_channels=6, latent_dim=3, hidden=8, layers=1, stride=4, grid_hw=(32, 32)).double()
+    torch.nn.init.normal_(head.residual.out.weight)    # a trained residual: it starts at zero
+    features = torch.randn(1, 6, 32, 32, dtype=torch.float64)
+    z = torch.randn(1, 2, 4, 4, 3, dtype=torch.float64)   # a 4 x 4 latent map, cells of 8 x 8 BEV cells
+    moved = z.clone()
+    moved[:, :, 0, 0] += 3.0                              # only the top-left latent cell
+    diff = (head(features, moved) - head(features, z)).abs()
+    # two bilinear steps (4 -> 8 -> 32) spread a latent cell over fewer than 16 rows and columns
+    assert diff[..., :8, :8].min() > 0
+    assert diff[..., 16:, :].max() == 0 and diff[..., :, 16:].max() == 0
+
+
+def test_a_spatial_latent_encoder_has_the_pooled_ones_weights_and_mean():
+    torch.manual_seed(0)
+    pooled, spatial = LatentEncoder(5, (8, 8), 3), LatentEncoder(5, (8, 8), 3, spatial=True)
+    torch.nn.init.normal_(pooled.to_gaussian.weight)
+    torch.nn.init.normal_(pooled.to_gaussian.bias)
+    spatial.load_state_dict(pooled.state_dict())          # same parameters: a pooled TVB starts a spatial one
+    x = torch.randn(2, 5, 8, 6)
+    _, mu, log_sigma = pooled.eval()(x)
+    _, mu_map, log_sigma_map = spatial.eval()(x)
+    assert mu.shape == (2, 3) and mu_map.shape == log_sigma_map.shape == (2, 4 * 3 * 3)  # 4 x 3 cells, D = 3
+    # a linear layer of the cells' mean is the mean of the layer on each cell
+    torch.testing.assert_close(mu_map.view(2, 12, 3).mean(1), mu, rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(log_sigma_map.view(2, 12, 3).mean(1), log_sigma, rtol=1e-5, atol=1e-5)
+
+
+def test_the_flow_on_a_latent_map_is_the_flow_on_each_cell():
+    d, cells, cond_dim = 4, 3, 5
+    torch.manual_seed(1)
+    flow = ConditionalPlanarFlow(d, 4, cond_dim).double()
+    with torch.no_grad():
+        flow.base.normal_(0.0, 1.5)
+        flow.amortise.weight.normal_(0.0, 0.5)
+    cond = torch.randn(2, cond_dim, dtype=torch.float64)
+    z0 = torch.randn(2, 2, cells * d, dtype=torch.float64)  # (B, S, cells * D), cell-major
+    zk, log_det = flow(z0, cond)
+    parts = [flow(z0[..., c * d:(c + 1) * d], cond) for c in range(cells)]
+    torch.testing.assert_close(zk, torch.cat([p[0] for p in parts], dim=-1))
+    torch.testing.assert_close(log_det, sum(p[1] for p in parts))
+    # and against autograd: the whole map's Jacobian determinant, one sample
+    jac = torch.autograd.functional.jacobian(
+        lambda v: flow(v.view(1, 1, -1), cond[:1])[0].view(-1), z0[0, 0])
+    torch.testing.assert_close(log_det[0, 0], torch.linalg.slogdet(jac)[1], rtol=1e-6, atol=1e-6)
 
 
 def test_latent_head_without_latent_takes_no_z():

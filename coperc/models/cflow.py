@@ -49,10 +49,17 @@ def gaussian_kl(mu_q: torch.Tensor, log_sigma_q: torch.Tensor,
 # --- prior and posterior nets ----------------------------------------------------------------
 
 class LatentEncoder(nn.Module):
-    """m residual blocks (block k > 0 halves the resolution), pooled to a diagonal Gaussian."""
+    """m residual blocks (block k > 0 halves the resolution), pooled to a diagonal Gaussian.
 
-    def __init__(self, in_channels: int, channels: Sequence[int], latent_dim: int) -> None:
+    spatial: no pooling; the last block's every cell gives its own D-dim Gaussian through the same
+    linear layer, so the latent is h*w*D-dimensional, cell-major (cell 0's D values first). The
+    layer's weights are the pooled version's: linear(mean of cells) = mean of linear(cell), so a
+    pooled encoder's weights start a spatial one whose cells average to the pooled Gaussian's mean.
+    """
+
+    def __init__(self, in_channels: int, channels: Sequence[int], latent_dim: int, spatial: bool = False) -> None:
         super().__init__()
+        self.spatial = spatial
         blocks, prev = [], in_channels
         for k, width in enumerate(channels):
             blocks.append(BasicBlock(prev, width, stride=1 if k == 0 else 2))
@@ -64,13 +71,14 @@ class LatentEncoder(nn.Module):
         nn.init.zeros_(self.to_gaussian.bias)
 
     def forward(self, x: torch.Tensor) -> tuple[list[torch.Tensor], torch.Tensor, torch.Tensor]:
-        """x (B, Cin, h, w) -> (block outputs fine to coarse, mu (B, D), log_sigma (B, D))."""
+        """x (B, Cin, h, w) -> (block outputs fine to coarse, mu, log_sigma), each (B, D), spatial (B, h'*w'*D)."""
         features = []
         for block in self.blocks:
             x = block(x)
             features.append(x)
-        mu, log_sigma = self.to_gaussian(x.mean(dim=(2, 3))).chunk(2, dim=-1)
-        return features, mu, log_sigma
+        pooled = x.flatten(2).transpose(1, 2) if self.spatial else x.mean(dim=(2, 3))  # (B, h'w', C) or (B, C)
+        mu, log_sigma = self.to_gaussian(pooled).chunk(2, dim=-1)
+        return features, mu.flatten(1), log_sigma.flatten(1)
 
 
 # --- planar flow ----------------------------------------------------------------------------
@@ -124,11 +132,17 @@ class ConditionalPlanarFlow(nn.Module):
             nn.init.zeros_(self.amortise.bias)
 
     def forward(self, z0: torch.Tensor, cond: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """z0 (B, S, D), cond (B, Cc) -> (zK (B, S, D), sum_k log|det J_k| (B, S)). K = 0 is the identity."""
-        params = self.base + self.amortise(cond).view(cond.shape[0], self.steps, 2 * self.latent_dim + 1)
-        z, log_det = z0, z0.new_zeros(z0.shape[:2])
+        """z0 (B, S, P*D), cond (B, Cc) -> (zK (B, S, P*D), sum_k log|det J_k| (B, S)). K = 0 is the identity.
+
+        P > 1 is a spatial latent, cell-major: every cell's D values go through the same steps, and
+        the log-determinants of the cells add up (the map is block-diagonal over cells).
+        """
+        b, s, total = z0.shape
+        params = self.base + self.amortise(cond).view(b, self.steps, 2 * self.latent_dim + 1)
+        z = z0.reshape(b, s * (total // self.latent_dim), self.latent_dim)
+        log_det = z.new_zeros(z.shape[:2])
         for k in range(self.steps):
-            u, w, b = params[:, k].split([self.latent_dim, self.latent_dim, 1], dim=-1)
-            z, ld = planar_step(z, u, w, b)
+            u, w, bias = params[:, k].split([self.latent_dim, self.latent_dim, 1], dim=-1)
+            z, ld = planar_step(z, u, w, bias)
             log_det = log_det + ld
-        return z, log_det
+        return z.view(b, s, total), log_det.view(b, s, -1).sum(-1)

@@ -71,7 +71,12 @@ class ModelConfig:
     latent_channels: tuple[int, ...] = (32, 48, 64, 64)  # m = len(...) residual blocks per latent net
                                    # (paper m=4); block k > 0 halves the resolution, and the decoder
                                    # climbs back up through them with skip connections
-    latent_dim: int = 6            # z dimension (paper: 6)
+    latent_dim: int = 6            # z dimension (paper: 6), per latent cell with spatial_latent
+    spatial_latent: bool = False   # False: one z for the whole scene, the latent nets' last block pooled
+                                   # (the paper, Probabilistic U-Net). True: one z per cell of that block
+                                   # (4x4 cells of 16 m with the defaults), the same layers applied per
+                                   # cell, so a scene's candidates can differ in one place and agree in
+                                   # another; the flow acts on each cell's z alike (cflow.py)
     flow_steps: int = 4            # K planar steps on the posterior sample, 0..8 (paper: 4; 0 = no flow)
     head_channels: int = 16        # width of the per-sample 1x1 head ("fcomb")
     head_layers: int = 1           # hidden 1x1 conv layers after the latent injection, before the logits

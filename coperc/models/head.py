@@ -17,6 +17,21 @@ def pointwise(layer: nn.Linear, h: torch.Tensor) -> torch.Tensor:
     return torch.matmul(layer.weight, h) + layer.bias[:, None]
 
 
+def latent_rows(z: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """The latent each cell of an H x W grid sees, as rows: (B, N, 1, D) for one z per scene, (B, N, H*W, D) for a map.
+
+    z (B, N, D) is one latent per sample; z (B, N, h, w, D) a latent map (cell-major, as a spatial
+    LatentEncoder's samples reshape), resized bilinearly to H x W when its grid is another.
+    """
+    if z.ndim == 3:
+        return z[:, :, None]
+    b, n, h, w, d = z.shape
+    maps = z.permute(0, 1, 4, 2, 3).reshape(b * n, d, h, w)
+    if (h, w) != (height, width):
+        maps = F.interpolate(maps, size=(height, width), mode="bilinear", align_corners=False)
+    return maps.reshape(b, n, d, height * width).transpose(-1, -2)
+
+
 class LatentHead(nn.Module):
     """Tile z over H x W, concatenate it to the decoder features, 1x1 convs to class logits.
 
@@ -26,7 +41,8 @@ class LatentHead(nn.Module):
     and `layers` + 1 small 1x1 convs run, batched over all N samples at once.
 
     With latent_dim 0 it has no latent input: `forward(features)` is a deterministic per-cell MLP
-    (N = 1), the mean part of `CoarseLatentHead`.
+    (N = 1), the mean part of `CoarseLatentHead`. A latent map (spatial latent) gives every cell
+    its own bias instead of one per sample.
     """
 
     chunk = 1024  # cells per pass of the per-sample part
@@ -39,7 +55,7 @@ class LatentHead(nn.Module):
         self.out = nn.Linear(hidden, NUM_CLASSES)
 
     def forward(self, features: torch.Tensor, z: torch.Tensor | None = None) -> torch.Tensor:
-        """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W); no z: N = 1."""
+        """features (B, C, H, W), z (B, N, D) or a latent map (B, N, h, w, D) -> logits (B, N, 3, H, W); no z: N = 1."""
         if (z is None) != (self.latent is None):
             raise ValueError("LatentHead: z is needed exactly when the head has a latent input (latent_dim > 0)")
         b, _, height, width = features.shape
@@ -47,14 +63,18 @@ class LatentHead(nn.Module):
         # hidden channels contiguous, and its bias and ReLU fuse into it or run in place, about
         # twice as fast on CPU as channel-first maps with their separate bias and ReLU passes.
         f = self.features(features.flatten(2).transpose(1, 2))[:, None]        # (B, 1, P, hidden), once
-        bias = self.latent(z)[:, :, None] if z is not None else None        # (B, N, 1, hidden)
+        bias = self.latent(latent_rows(z, height, width)) if z is not None else None  # (B, N, 1 or P, hidden)
+        per_cell = bias is not None and bias.shape[2] > 1
         samples = z.shape[1] if z is not None else 1
         out = f.new_empty(b, samples, NUM_CLASSES, height * width)
         # Cell chunks keep the (B, N, chunk, hidden) intermediates in cache: at N = 30 on a
         # 128x128 grid that is several times faster on CPU than one pass. Cells are independent.
         for start in range(0, height * width, self.chunk):
             cells = f[:, :, start:start + self.chunk]
-            h = torch.relu_(cells + bias) if bias is not None else torch.relu(cells)  # (B, N, chunk, hidden)
+            if bias is None:
+                h = torch.relu(cells)
+            else:                                                            # (B, N, chunk, hidden)
+                h = torch.relu_(cells + (bias[:, :, start:start + self.chunk] if per_cell else bias))
             for layer in self.hidden:
                 h = torch.relu_(layer(h))
             out[..., start:start + self.chunk] = self.out(h).transpose(-1, -2)
@@ -101,7 +121,7 @@ class CoarseLatentHead(nn.Module):
         self.register_buffer("cols", bilinear_matrix(width // stride, stride).T.contiguous(), persistent=False)
 
     def forward(self, features: torch.Tensor, z: torch.Tensor) -> torch.Tensor:
-        """features (B, C, H, W), z (B, N, D) -> candidate logits (B, N, 3, H, W)."""
+        """features (B, C, H, W), z (B, N, D) or a latent map (B, N, h, w, D) -> candidate logits (B, N, 3, H, W)."""
         coarse = F.avg_pool2d(features, self.stride)
         residual = self.residual(coarse, z)                                  # (B, N, 3, h, w)
         up = torch.matmul(self.rows, torch.matmul(residual, self.cols))     # (B, N, 3, H, W)

@@ -66,8 +66,8 @@ class TVB(nn.Module):
                    if cfg.decoder_over_prior else BevDecoder(dim, (), cfg.decoder_channels, cfg.context_dilations))
         return cls(cfg,
                    CrossViewEncoder.from_config(cfg),
-                   LatentEncoder(dim, chans, cfg.latent_dim),
-                   LatentEncoder(posterior_in, chans, cfg.latent_dim),
+                   LatentEncoder(dim, chans, cfg.latent_dim, cfg.spatial_latent),
+                   LatentEncoder(posterior_in, chans, cfg.latent_dim, cfg.spatial_latent),
                    ConditionalPlanarFlow(cfg.latent_dim, cfg.flow_steps, dim),
                    decoder,
                    (LatentHead(decoder.out_channels, cfg.latent_dim, cfg.head_channels, cfg.head_layers)
@@ -96,6 +96,13 @@ class TVB(nn.Module):
             add_image_losses(self.config, out["losses"], self.encoder.image_losses(image_features, batch))
         return out
 
+    def _as_map(self, z: torch.Tensor, coarsest: torch.Tensor) -> torch.Tensor:
+        """z as the head takes it: as drawn (B, N, D) for one latent per scene; a spatial latent's draws
+        (B, N, h*w*D) viewed as the map (B, N, h, w, D) on the grid of the latent nets' last block."""
+        if not self.config.spatial_latent:
+            return z
+        return z.view(z.shape[0], z.shape[1], *coarsest.shape[-2:], self.config.latent_dim)
+
     def decode(self, x: torch.Tensor, batch: dict[str, torch.Tensor], samples: int | None = None, step: int = 0,
                generator: torch.Generator | None = None, uncertainty: bool = True
                ) -> dict[str, torch.Tensor | dict[str, torch.Tensor]]:
@@ -110,7 +117,8 @@ class TVB(nn.Module):
         prior_features, mu_p, log_sigma_p = self.prior(x)
         features = (self.decoder(prior_features[-1], prior_features[-2::-1]) if cfg.decoder_over_prior
                     else self.decoder(x))
-        candidates = self.head(features, gaussian_sample(mu_p, log_sigma_p, n, generator))
+        z = gaussian_sample(mu_p, log_sigma_p, n, generator)
+        candidates = self.head(features, self._as_map(z, prior_features[-1]))
         probs = torch.sigmoid(candidates)
         fused = self.fusion(probs)
         out: dict[str, torch.Tensor | dict[str, torch.Tensor]] = {"candidates": candidates, "fused": fused}
@@ -124,7 +132,7 @@ class TVB(nn.Module):
         _, mu_q, log_sigma_q = self.posterior(torch.cat([x, c], dim=1))
         z0 = gaussian_sample(mu_q, log_sigma_q, 1, generator)
         zk, log_det = self.flow(z0, x.mean(dim=(2, 3)))
-        out["posterior"] = self.head(features, zk)
+        out["posterior"] = self.head(features, self._as_map(zk, prior_features[-1]))
         out["losses"] = tvb_losses(
             cfg, step, posterior_logits=out["posterior"], fused=fused, target=target,
             mask=batch["visibility"] if cfg.use_visibility else None, z0=z0, zk=zk, log_det=log_det,
