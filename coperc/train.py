@@ -36,6 +36,7 @@ import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -92,6 +93,8 @@ class TrainConfig:
                                    # paper's TVB is built on a trained CVT. Applied after init_from.
     freeze: list[str] = field(default_factory=list)  # TVB parts kept at init_from's weights
                                    # (encoder, prior, posterior, flow, decoder, head, fusion)
+    fresh: list[str] = field(default_factory=list)  # TVB parts that start at their own initialisation,
+                                   # not init_from's weights (a part whose config changed its shape)
     augment_delayed: float = 0.0   # share of cooperative batches whose peers are late ...
     augment_delay: int = 1         # ... by this many simulated frames (their newest stored sample that old)
     augment_loss: float = 0.0      # probability that each peer of a cooperative batch is dropped
@@ -149,10 +152,17 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
         raise TrainConfigError(f"{path}: kind: coop_tvb needs `fusion` (one of {', '.join(KNOWN_FEATURE_FUSIONS)})")
     if config.fusion and config.kind == "cvt":
         raise TrainConfigError(f"{where('fusion')}: cooperative training is for TVB; kind is 'cvt'")
-    bad_parts = sorted(set(config.freeze) - set(checkpoint.TVB_PARTS))
-    if bad_parts:
-        raise TrainConfigError(f"{path}: freeze: unknown part(s) {bad_parts}; expected TVB parts among "
-                               f"{', '.join(checkpoint.TVB_PARTS)}")
+    for knob in ("freeze", "fresh"):
+        bad_parts = sorted(set(getattr(config, knob)) - set(checkpoint.TVB_PARTS))
+        if bad_parts:
+            raise TrainConfigError(f"{path}: {knob}: unknown part(s) {bad_parts}; expected TVB parts among "
+                                   f"{', '.join(checkpoint.TVB_PARTS)}")
+    if config.fresh and (config.kind == "cvt" or not config.init_from):
+        raise TrainConfigError(f"{path}: fresh: names TVB parts that do not take init_from's weights, so a "
+                               f"TVB run with init_from is needed")
+    if set(config.fresh) & set(config.freeze):
+        raise TrainConfigError(f"{path}: fresh and freeze both name {sorted(set(config.fresh) & set(config.freeze))}: "
+                               f"a frozen part keeps init_from's weights")
     if config.freeze and (config.kind == "cvt" or not config.init_from):
         raise TrainConfigError(f"{path}: freeze: frozen parts keep init_from's weights, so a TVB run "
                                f"with init_from is needed")
@@ -263,7 +273,7 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
         step, best = int(saved.extra["step"]), dict(saved.extra["best"])
     else:
         if config.init_from:
-            init_weights(model, config.init_from, device)
+            init_weights(model, config.init_from, device, fresh=config.fresh)
         if config.encoder_from:
             init_encoder(model, config.encoder_from, device)
 
@@ -346,9 +356,10 @@ def train(config: TrainConfig, data: str | Path, out: str | Path, *, resume: boo
     return best
 
 
-def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") -> None:
+def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu", fresh: Sequence[str] = ()) -> None:
     """Start `model` from the checkpoint `path`: a TVB's weights go into a TVB or a CooperativeTVB's
-    base; a coop_tvb checkpoint with the same fusion fills a CooperativeTVB whole."""
+    base; a coop_tvb checkpoint with the same fusion fills a CooperativeTVB whole. The TVB parts
+    named in `fresh` keep `model`'s own weights."""
     saved = checkpoint.load(path, map_location=device)
     source, target = saved.model, model
     whole = (isinstance(source, CooperativeTVB) and isinstance(target, CooperativeTVB)
@@ -363,6 +374,11 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu") 
     if isinstance(target, TVB) and isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead):
         state = coarse_head_state(state, target)
     state = with_new_parts(state, target)
+    own = target.state_dict()
+    for part in fresh:
+        prefix = checkpoint.part_prefix(target, part)
+        state = {**{k: v for k, v in state.items() if not k.startswith(prefix)},
+                 **{k: v for k, v in own.items() if k.startswith(prefix)}}
     try:
         target.load_state_dict(state)
     except RuntimeError as err:

@@ -94,6 +94,9 @@ def test_resume_with_another_model_is_refused(tiny_data, tiny_model, tmp_path, c
     ({"batch_size": 0}, "batch_size: expected at least 1"),
     ({"model": {"flow_steps": 99}}, "model: ModelConfig.flow_steps"),
     ({"lr": True}, "lr: expected float"),
+    ({"fresh": ["wheels"], "init_from": "x.pt"}, "fresh: unknown part"),
+    ({"fresh": ["prior"]}, "fresh: .*init_from is needed"),
+    ({"fresh": ["prior"], "freeze": ["prior"], "init_from": "x.pt"}, "fresh and freeze both name"),
 ])
 def test_bad_training_configs_name_the_problem(tmp_path, doc, message):
     path = tmp_path / "bad.yaml"
@@ -180,3 +183,33 @@ def test_a_frozen_encoder_run_writes_a_whole_tvb_that_stands_alone(tiny_data, ti
     assert trained.kind == "tvb"
     assert all(torch.equal(a, b) for a, b in zip(trained.encoder.state_dict().values(),
                                                    checkpoint.load(first / "last.pt").model.encoder.state_dict().values()))
+
+
+def test_fresh_parts_keep_their_own_start_and_the_rest_takes_init_froms(tiny_model, tmp_path):
+    """A spatial latent on another block grid changes the prior's and posterior's shapes: those
+    parts start fresh while everything else comes from the pooled TVB."""
+    import dataclasses
+
+    import torch
+
+    from coperc.models import checkpoint
+    from coperc.models.config import PRESETS
+    from coperc.train import init_weights
+
+    pooled_config = dataclasses.replace(PRESETS["tvb"], **{k: tuple(v) if isinstance(v, list) else v
+                                                           for k, v in tiny_model.items()})
+    torch.manual_seed(0)
+    pooled = checkpoint.build_model("tvb", pooled_config, None)
+    checkpoint.save(tmp_path / "pooled.pt", pooled, pooled_config)
+    spatial_config = dataclasses.replace(pooled_config, spatial_latent=True,
+                                         latent_channels=(2 * pooled_config.latent_channels[0],))
+    torch.manual_seed(1)
+    spatial = checkpoint.build_model("tvb", spatial_config, None)
+    own = {k: v.clone() for k, v in spatial.state_dict().items()}
+    with pytest.raises(TrainConfigError, match="do not fit"):
+        init_weights(spatial, tmp_path / "pooled.pt")
+    init_weights(spatial, tmp_path / "pooled.pt", fresh=["prior", "posterior"])
+    source = pooled.state_dict()
+    for name, value in spatial.state_dict().items():
+        expected = own[name] if name.startswith(("prior.", "posterior.")) else source[name]
+        assert torch.equal(value, expected), name

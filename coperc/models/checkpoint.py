@@ -96,7 +96,8 @@ def tvb_part(model: nn.Module, part: str) -> nn.Module:
     return getattr(tvb, part)
 
 
-def _part_prefix(model: nn.Module, part: str) -> str:
+def part_prefix(model: nn.Module, part: str) -> str:
+    """The state-dict prefix of TVB part `part` in `model` (a TVB or a CooperativeTVB)."""
     return f"base.{part}." if isinstance(model, CooperativeTVB) else f"{part}."
 
 
@@ -115,7 +116,7 @@ def save(path: str | Path, model: Model, config: ModelConfig, extra: dict[str, A
     if frozen:
         if frozen_from is None:
             raise CheckpointError(f"{path}: frozen parts {list(frozen)} need the checkpoint they come from")
-        prefixes = tuple(_part_prefix(model, part) for part in frozen)
+        prefixes = tuple(part_prefix(model, part) for part in frozen)
         state = {k: v for k, v in state.items() if not k.startswith(prefixes)}
         base = Path(frozen_from)
         extra["base"] = {"path": os.path.relpath(base.resolve(), Path(path).resolve().parent),
@@ -175,7 +176,7 @@ def load(path: str | Path, map_location: str | torch.device = "cpu") -> Checkpoi
     frozen: tuple[str, ...] = ()   # state-dict prefixes of the parts that come from the base
     if "base" in extra:
         _load_frozen_parts(path, model, extra["base"], map_location)
-        frozen = tuple(_part_prefix(model, part) for part in extra["base"]["parts"])
+        frozen = tuple(part_prefix(model, part) for part in extra["base"]["parts"])
     _check_fit(path, model, data["state_dict"], frozen)
     model.load_state_dict(data["state_dict"], strict=not frozen)
     return Checkpoint(model.eval(), config, data["kind"], extra)
