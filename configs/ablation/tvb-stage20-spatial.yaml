@@ -5,6 +5,8 @@
 # coarse residual head, can lower the reconstruction loss only a little. Per cell, the posterior
 # can say where a vehicle is. No new weights: the pooled layers are applied per cell, so the
 # shipped TVB starts it. Compared with the nineteenth stage's controls (same recipe, seeds 31, 32).
+# Result (docs/model-card.md, "Spatial latents and the KL's weight"): KL about 0 nats, the spread
+# where wrong lower than the controls', IoU the controls'. Not kept.
 #
 #   coperc train --config configs/ablation/tvb-stage20-spatial.yaml --data data/v3 --out runs/sp-seed31
 #   coperc train --config configs/ablation/tvb-stage20-spatial.yaml --data data/v3 --seed 32 --out runs/sp-seed32
