@@ -22,8 +22,19 @@ def key_path(parent: str, key: object) -> str:
 
 
 def expected(where: str, what: str, got: Any) -> str:
-    """The message of a bad value: `WHERE: expected WHAT, got VALUE` (the value as repr)."""
-    return f"{where}: expected {what}, got {got!r}"
+    """The message of a bad value: `WHERE: expected WHAT, got VALUE` (the value as repr).
+
+    A number that YAML read as text (PyYAML takes `1e-6` for a string: its floats need a dot)
+    gets a hint saying how to write it.
+    """
+    hint = ""
+    if isinstance(got, str):
+        try:
+            float(got)
+            hint = f" (YAML read it as text; write it with a dot, as {float(got)!r} or 1.0e-6)"
+        except ValueError:
+            pass
+    return f"{where}: expected {what}, got {got!r}{hint}"
 
 
 def unknown_keys(keys: Sequence[str], known: Iterable[str]) -> str:

@@ -116,6 +116,13 @@ class ModelConfig:
         def bad(field: str, what: str) -> ValueError:
             return ValueError(expected(f"ModelConfig.{field}", what, getattr(self, field)))
 
+        for f in dataclasses.fields(self):   # each field's type first, so that a wrong one is named
+            wanted, value = type(f.default), getattr(self, f.name)
+            ok = isinstance(value, (tuple, list) if wanted is tuple else wanted) \
+                or (wanted is float and isinstance(value, int))
+            if not ok or isinstance(value, bool) != (wanted is bool):
+                raise bad(f.name, wanted.__name__)
+
         for name in ("bev_height", "bev_width", "embed_dim", "heads", "mlp_ratio", "latent_dim",
                      "head_channels", "samples", "train_samples", "baf_hidden", "attention_chunk"):
             if getattr(self, name) < 1:
