@@ -38,7 +38,7 @@
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --init-from runs/soup17/best.pt \
 #       --seed 29 --out runs/tvb-s18-seed29                                            # and --seed 30
 #   coperc average runs/tvb-s18-seed29/best.pt runs/tvb-s18-seed30/best.pt --out runs/soup18/best.pt
-# The nineteenth (not shipped yet: checkpoints/tvb-next.pt) from the shipped eighteenth, in two seeds,
+# The nineteenth (not shipped) from the shipped eighteenth, in two seeds,
 # and their mean:
 #   coperc train --config configs/tvb-stage8.yaml --data data/v3 --seed 31 --out runs/ctl-seed31   # and --seed 32
 #   coperc average runs/ctl-seed31/best.pt runs/ctl-seed32/best.pt --out runs/soup19-ctl/best.pt
