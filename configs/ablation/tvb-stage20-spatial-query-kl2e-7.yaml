@@ -3,7 +3,7 @@
 # KL at all, does use z (docs/model-card.md, "Spatial latents and the KL's weight"), but with a code
 # of tens of thousands of nats; at 2e-5 that code costs far more than the reconstruction gains.
 # Result, two seeds (docs/model-card.md, "Spatial latents and the KL's weight"): KL about 6000 nats,
-# spread as at 1e-6, GED² less good (0.347 and 0.341). 1e-6 is the better weight.
+# spread and IoU as at 1e-6, GED² less good (0.347 and 0.341). By GED², 1e-6 is the better weight.
 #
 #   coperc train --config configs/ablation/tvb-stage20-spatial-query-kl2e-7.yaml --data data/v3 --out runs/spq-kl2e-7-seed31
 kind: tvb
