@@ -34,9 +34,9 @@ import dataclasses
 import json
 import math
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from collections.abc import Sequence
 from typing import Any
 
 import torch
@@ -53,7 +53,7 @@ from coperc.models.coop import CooperativeTVB
 from coperc.models.head import CoarseLatentHead, LatentHead
 from coperc.models.tvb import TVB
 from coperc.progress import progress
-from coperc.validate import expected, read_yaml, unknown_keys
+from coperc.validate import expected, fits_type, read_yaml, unknown_keys
 
 
 class TrainConfigError(CopercError, ValueError):
@@ -138,10 +138,8 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
     for key, value in doc.items():
         if key not in fields:
             raise TrainConfigError(unknown_keys([where(key)], fields))
-        wanted = type(getattr(defaults, key))
-        ok = isinstance(value, wanted) or (wanted is float and isinstance(value, int))
-        if not ok or isinstance(value, bool) != (wanted is bool):
-            raise TrainConfigError(expected(where(key), wanted.__name__, value))
+        if not fits_type(value, getattr(defaults, key)):
+            raise TrainConfigError(expected(where(key), type(getattr(defaults, key)).__name__, value))
     config = TrainConfig(**doc)
     if config.kind not in ("tvb", "cvt", CooperativeTVB.kind):
         raise TrainConfigError(expected(f"{path}: kind", "one of ['coop_tvb', 'cvt', 'tvb']", config.kind))
@@ -157,15 +155,13 @@ def load_train_config(path: str | Path, overrides: dict[str, Any] | None = None)
         if bad_parts:
             raise TrainConfigError(f"{path}: {knob}: unknown part(s) {bad_parts}; expected TVB parts among "
                                    f"{', '.join(checkpoint.TVB_PARTS)}")
-    if config.fresh and (config.kind == "cvt" or not config.init_from):
-        raise TrainConfigError(f"{path}: fresh: names TVB parts that do not take init_from's weights, so a "
-                               f"TVB run with init_from is needed")
+    for knob, what in (("fresh", "names TVB parts that do not take init_from's weights"),
+                       ("freeze", "frozen parts keep init_from's weights")):
+        if getattr(config, knob) and (config.kind == "cvt" or not config.init_from):
+            raise TrainConfigError(f"{path}: {knob}: {what}, so a TVB run with init_from is needed")
     if set(config.fresh) & set(config.freeze):
         raise TrainConfigError(f"{path}: fresh and freeze both name {sorted(set(config.fresh) & set(config.freeze))}: "
                                f"a frozen part keeps init_from's weights")
-    if config.freeze and (config.kind == "cvt" or not config.init_from):
-        raise TrainConfigError(f"{path}: freeze: frozen parts keep init_from's weights, so a TVB run "
-                               f"with init_from is needed")
     if not (0.0 <= config.augment_delayed <= 1.0 and 0.0 <= config.augment_loss < 1.0 and config.augment_delay >= 1):
         raise TrainConfigError(f"{path}: augment_*: expected augment_delayed in [0, 1], augment_loss in [0, 1) and "
                                f"augment_delay >= 1, got {config.augment_delayed!r}, {config.augment_loss!r} and "
@@ -374,11 +370,10 @@ def init_weights(model: torch.nn.Module, path: str | Path, device: str = "cpu", 
     if isinstance(target, TVB) and isinstance(target.head, CoarseLatentHead) and isinstance(source.head, LatentHead):
         state = coarse_head_state(state, target)
     state = with_new_parts(state, target)
-    own = target.state_dict()
-    for part in fresh:
-        prefix = checkpoint.part_prefix(target, part)
-        state = {**{k: v for k, v in state.items() if not k.startswith(prefix)},
-                 **{k: v for k, v in own.items() if k.startswith(prefix)}}
+    if fresh:
+        prefixes = tuple(checkpoint.part_prefix(target, part) for part in fresh)
+        state = {k: v for k, v in state.items() if not k.startswith(prefixes)}
+        state |= {k: v for k, v in target.state_dict().items() if k.startswith(prefixes)}
     try:
         target.load_state_dict(state)
     except RuntimeError as err:

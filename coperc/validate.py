@@ -37,6 +37,15 @@ def expected(where: str, what: str, got: Any) -> str:
     return f"{where}: expected {what}, got {got!r}{hint}"
 
 
+def fits_type(value: Any, default: Any) -> bool:
+    """Whether a config value has the type of its field's default: an int stands for a float, a
+    list and a tuple for each other (YAML has only lists), and a bool only for a bool."""
+    wanted = type(default)
+    kinds = (tuple, list) if wanted in (tuple, list) else wanted
+    ok = isinstance(value, kinds) or (wanted is float and isinstance(value, int))
+    return ok and isinstance(value, bool) == (wanted is bool)
+
+
 def unknown_keys(keys: Sequence[str], known: Iterable[str]) -> str:
     """The message of keys outside the schema, each named by its key path, and the known ones."""
     noun = "unknown key" if len(keys) == 1 else "unknown keys"

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from coperc.geometry import BevGrid
-from coperc.validate import expected
+from coperc.validate import expected, fits_type
 
 NUM_CLASSES = 3  # channel order: 0 vehicle, 1 drivable area, 2 lane
 
@@ -117,11 +117,8 @@ class ModelConfig:
             return ValueError(expected(f"ModelConfig.{field}", what, getattr(self, field)))
 
         for f in dataclasses.fields(self):   # each field's type first, so that a wrong one is named
-            wanted, value = type(f.default), getattr(self, f.name)
-            ok = isinstance(value, (tuple, list) if wanted is tuple else wanted) \
-                or (wanted is float and isinstance(value, int))
-            if not ok or isinstance(value, bool) != (wanted is bool):
-                raise bad(f.name, wanted.__name__)
+            if not fits_type(getattr(self, f.name), f.default):
+                raise bad(f.name, type(f.default).__name__)
 
         for name in ("bev_height", "bev_width", "embed_dim", "heads", "mlp_ratio", "latent_dim",
                      "head_channels", "samples", "train_samples", "baf_hidden", "attention_chunk"):
