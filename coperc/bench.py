@@ -1,7 +1,9 @@
 """Model benchmarks shared by benchmarks/bench_model.py and the CLI: CPU inference latency and sizes.
 
 `bench_model` times TVB at every (K, N) asked for and the CVT baseline in one run, eval mode under
-torch.inference_mode, batch 1, at the default presets' sizes (4 cameras of 96x128, BEV 128x128).
+torch.inference_mode, batch 1, with the architectures of the shipped weights (coperc/weights/tvb.pt and
+cvt.pt: what `coperc run` runs; 4 cameras of 96x128, BEV 128x128). Weights are drawn afresh: they do
+not change the work.
 Configurations are interleaved round by round (each round runs every configuration once, in a
 shuffled order) so that drifts in a shared machine's load hit all of them alike; each figure is
 the median over the rounds after warmup. At inference z is drawn from the prior and the flow does
@@ -22,8 +24,8 @@ from typing import Any
 import torch
 
 from coperc.allocator import keep_freed_memory
-from coperc.models.checkpoint import build_model
-from coperc.models.config import PRESETS
+from coperc.models.checkpoint import WEIGHTS_DIR, build_model, load
+from coperc.models.config import ModelConfig
 
 TARGETS = {"tvb_over_cvt": 1.84, "n30_over_n1": 1.15, "k6_over_k0": 1.05}
 
@@ -46,11 +48,16 @@ def _batch(cameras: int, height: int, width: int, scenario: str | Path | None) -
             "cam_to_ego": torch.tensor(rig.cam_to_vehicle, dtype=torch.float32).repeat(reps, 1, 1)[:cameras][None]}
 
 
+def shipped_configs() -> dict[str, ModelConfig]:
+    """The model configs of the shipped `tvb.pt` and `cvt.pt`, by kind."""
+    return {kind: load(WEIGHTS_DIR / f"{kind}.pt").config for kind in ("tvb", "cvt")}
+
+
 def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[int] = (1, 10, 30, 50, 100),
                 repeats: int = 15, warmup: int = 3, threads: int | None = None, cameras: int = 4,
                 image_hw: tuple[int, int] = (96, 128), scenario: str | Path | None = None,
-                seed: int = 0, keep_memory: bool = True, overrides: dict[str, Any] | None = None
-                ) -> dict[str, Any]:
+                seed: int = 0, keep_memory: bool = True, overrides: dict[str, Any] | None = None,
+                configs: dict[str, ModelConfig] | None = None) -> dict[str, Any]:
     """Median CPU latency (ms) and parameter counts of CVT and TVB over K x N, plus the target ratios.
 
     TVB at flow_steps K is timed at every N in `samples`; since K does not change the inference
@@ -58,20 +65,21 @@ def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[i
     other K at N = 30 (or the first N given). keep_memory: first keep freed memory in the
     process (`coperc.allocator`), as every coperc command and agent does; False measures glibc's
     default only if nothing in this process has kept it already. overrides: ModelConfig fields
-    that replace the presets' for every model timed, CVT and TVB (an ablation's cost). Returns a
-    JSON-ready dict.
+    that replace the configs' for every model timed, CVT and TVB (an ablation's cost). configs: the
+    "tvb" and "cvt" model configs timed (default `shipped_configs()`). Returns a JSON-ready dict.
     """
     if threads is not None:
         torch.set_num_threads(threads)
     memory_kept = keep_freed_memory() if keep_memory else False
     torch.manual_seed(seed)
     batch = _batch(cameras, *image_hw, scenario)
-    models = {"cvt": build_model("cvt", dataclasses.replace(PRESETS["cvt"], **(overrides or {}))).eval()}
+    configs = configs or shipped_configs()
+    models = {"cvt": build_model("cvt", dataclasses.replace(configs["cvt"], **(overrides or {}))).eval()}
     ref_k = 4 if 4 in flow_steps else flow_steps[0]
     ref_n = 30 if 30 in samples else samples[0]
     runs: dict[str, tuple[str, int | None]] = {"cvt": ("cvt", None)}
     for k in flow_steps:
-        config = dataclasses.replace(PRESETS["tvb"], **(overrides or {}), flow_steps=k)
+        config = dataclasses.replace(configs["tvb"], **(overrides or {}), flow_steps=k)
         models[f"tvb_k{k}"] = build_model("tvb", config).eval()
         for n in samples if k == ref_k else (ref_n,):
             runs[f"tvb_k{k}_n{n}"] = (f"tvb_k{k}", n)
@@ -102,7 +110,7 @@ def bench_model(flow_steps: Sequence[int] = (0, 1, 2, 4, 6), samples: Sequence[i
         "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                     "torch": torch.__version__, "threads": torch.get_num_threads()},
         "setup": {"batch": 1, "cameras": cameras, "image_hw": list(image_hw),
-                  "bev_hw": [PRESETS["tvb"].bev_height, PRESETS["tvb"].bev_width],
+                  "bev_hw": [configs["tvb"].bev_height, configs["tvb"].bev_width],
                   "repeats": repeats, "warmup": warmup, "reference": {"flow_steps": ref_k, "samples": ref_n},
                   "overrides": {k: list(v) if isinstance(v, tuple) else v for k, v in (overrides or {}).items()},
                   "freed_memory_kept": memory_kept},

@@ -5,7 +5,7 @@ from __future__ import annotations
 import platform
 
 from coperc.allocator import keep_freed_memory
-from coperc.bench import bench_model, format_table
+from coperc.bench import bench_model, format_table, shipped_configs
 
 
 def test_keep_freed_memory_applies_on_glibc():
@@ -31,11 +31,22 @@ def test_bench_model_reports_every_configuration_and_ratio():
 
 def test_overrides_time_the_ablated_models():
     """--no-context's path: the overrides reach CVT and every TVB timed, and the setup records them."""
-    from coperc.models import PRESETS, build_model
+    from coperc.models import build_model
     base = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1)
     ablated = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1,
                           overrides={"context_dilations": ()})
     for kind, name in (("tvb", "tvb_k4"), ("cvt", "cvt")):
-        blocks = sum(p.numel() for p in build_model(kind, PRESETS[kind]).decoder.context.parameters())
+        blocks = sum(p.numel() for p in build_model(kind, shipped_configs()[kind]).decoder.context.parameters())
         assert blocks > 0 and base["params"][name] - ablated["params"][name] == blocks, kind
     assert ablated["setup"]["overrides"] == {"context_dilations": []}
+
+
+def test_bench_model_times_the_shipped_architectures():
+    """What `coperc run` runs: the configs stored in coperc/weights/tvb.pt and cvt.pt, not a preset's."""
+    from coperc.models import load
+    from coperc.models.checkpoint import WEIGHTS_DIR
+    result = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1)
+    for kind, name in (("tvb", "tvb_k4"), ("cvt", "cvt")):
+        shipped = load(WEIGHTS_DIR / f"{kind}.pt")
+        assert shipped.config == shipped_configs()[kind]
+        assert result["params"][name] == sum(p.numel() for p in shipped.model.parameters()), kind

@@ -19,7 +19,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench = p.add_subparsers(dest="what", required=True, metavar="WHAT")
     q = bench.add_parser("model", help="CPU inference latency and parameter counts, as ratios",
                          description="CPU inference latency and parameter counts of the CVT baseline and TVB "
-                                     "for several K and N, measured in one run, as ratios.")
+                                     "for several K and N, measured in one run, as ratios; the architectures "
+                                     "are the shipped checkpoints' (coperc/weights), the weights drawn afresh.")
     q.add_argument("--json", default=None, help="also write the figures to this JSON file")
     q.add_argument("--repeats", type=positive, default=7, help="timed rounds (default 7)")
     q.add_argument("--threads", type=positive, default=1, help="torch threads (default 1)")
