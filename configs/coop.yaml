@@ -8,7 +8,13 @@
 #   coperc train --config configs/coop.yaml --fusion attfuse --data data/coop --out runs/coop-attfuse
 kind: tvb
 preset: tvb
-model: {}
+# the shipped tvb.pt's latent: one z per 2 m cell, the KL weighted 1e-6 (configs/tvb-stage20.yaml);
+# the model config must be the base's, or its weights do not load
+model:
+  spatial_latent: true
+  latent_channels: [64]
+  l2: 0.000001
+  l3: 0.000001
 init_from: coperc/weights/tvb.pt
 freeze: [encoder, prior, posterior]
 steps: 600
