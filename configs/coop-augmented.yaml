@@ -5,7 +5,11 @@
 #   coperc train --config configs/coop-augmented.yaml --fusion attfuse --data data/coop --out runs/coop-attfuse-aug-s0
 kind: tvb
 preset: tvb
-model: {}
+model:                              # the shipped tvb.pt's latent, as in configs/coop.yaml
+  spatial_latent: true
+  latent_channels: [64]
+  l2: 0.000001
+  l3: 0.000001
 init_from: coperc/weights/tvb.pt
 freeze: [encoder, prior, posterior]
 steps: 600

@@ -8,11 +8,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import torch
 import yaml
 
 from coperc.cli import main
-from coperc.models.checkpoint import load
-from coperc.train import TrainConfigError, learning_rate, load_train_config
+from coperc.models.checkpoint import build_model, load
+from coperc.train import TrainConfigError, init_weights, learning_rate, load_train_config
 
 ROOT = Path(__file__).resolve().parents[1]
 def _config(tmp_path: Path, model: dict, **overrides) -> Path:
@@ -115,6 +116,20 @@ def test_every_shipped_config_loads(path):
     overrides = {"fusion": "fcooper"} if path.name.startswith("coop") else None
     config = load_train_config(path, overrides)
     assert config.steps >= 1
+
+
+@pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml"])
+def test_configs_over_the_shipped_tvb_fit_it(name):
+    """The cooperative TVBs and the next TVB stage start from the shipped tvb.pt: their model
+    config must be that TVB's, or `coperc train` refuses its weights (a new tvb.pt needs them edited)."""
+    overrides = {"fusion": "fcooper"} if name.startswith("coop") else None
+    config = load_train_config(ROOT / "configs" / name, overrides)
+    assert config.init_from == "coperc/weights/tvb.pt" and not config.fresh
+    model = build_model("coop_tvb" if overrides else "tvb", config.model_config(), config.fusion_spec())
+    init_weights(model, ROOT / config.init_from)
+    tvb = model.base if overrides else model
+    for key, value in load(ROOT / config.init_from).model.state_dict().items():
+        assert torch.equal(tvb.state_dict()[key], value), key
 
 
 def test_missing_files_are_clear_errors(tmp_path, capsys):

@@ -1,0 +1,25 @@
+# The twentieth stage's recipe again, from its result (the shipped tvb.pt): the whole model 2000
+# steps more, with the spatial latent (one z per 2 m cell) and the KL weighted 1e-6, prior and
+# posterior kept this time. The next TVB stage starts here, as configs/tvb-stage8.yaml served the
+# eighth to nineteenth stages (docs/model-card.md, "Training"). Not run yet.
+#
+#   coperc train --config configs/tvb-stage21.yaml --data data/v3 --seed 33 --out runs/tvb-s21-seed33   # and a second seed
+kind: tvb
+preset: tvb
+model:
+  kl_warmup_steps: 0
+  spatial_latent: true
+  latent_channels: [64]
+  l2: 0.000001
+  l3: 0.000001
+init_from: coperc/weights/tvb.pt
+steps: 2000
+batch_size: 4
+lr: 0.0005
+warmup_steps: 50
+val_every: 250
+val_limit: 0
+val_samples: 4
+seed: 33
+threads: 1
+vehicle_target: visible
