@@ -1,4 +1,4 @@
-# Twentieth stage, the shipped tvb.pt (from soup18, the nineteenth stage's start): a spatial latent,
+# Twentieth stage, shipped as tvb.pt until the twenty-first (from soup18, the nineteenth stage's start): a spatial latent,
 # one 6-dim z per 2 m cell of the 32x32 query grid (prior and posterior start fresh: their last block
 # changes shape), with the KL weighted 1e-6. configs/ablation/tvb-stage20-spatial-query.yaml weights
 # it 2e-5 (the ELBO's weight for a mean reconstruction loss): there the posterior collapsed, because
