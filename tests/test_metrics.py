@@ -128,3 +128,18 @@ def test_scenario_of_a_sample_is_its_folder_before_the_seed():
     assert scenario_of("intersection_seed11005/0/000000") == "intersection"
     assert scenario_of("my_highway_seed7/1/000002") == "my_highway"      # underscores in the name survive
     assert scenario_of("hand-made/0/000000") == "hand-made"              # not written by coperc dataset
+
+
+def test_the_spread_is_drawn_on_its_own_scale():
+    """A spread of a few hundredths (what candidates differ by where the map is wrong) fills the
+    heat map's range: its largest cell gets the colour map's top, a zero cell its bottom."""
+    import cv2
+    from coperc.eval.evaluate import bev_panel
+    h = w = 32
+    target = np.zeros((3, h, w), bool)
+    spread = np.zeros((3, h, w), np.float32)
+    spread[1, -1, -1] = 0.03                       # bottom right, away from the title
+    row = bev_panel(target, [("fused", np.full((3, h, w), 0.5, np.float32))], spread, scale=1)
+    tile = row[:, -w:]                             # the last tile is the spread's
+    inferno = cv2.cvtColor(cv2.applyColorMap(np.array([[0, 255]], np.uint8), cv2.COLORMAP_INFERNO), cv2.COLOR_BGR2RGB)[0]
+    assert np.array_equal(tile[-1, -1], inferno[1]) and np.array_equal(tile[-1, 0], inferno[0])

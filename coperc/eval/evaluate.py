@@ -205,11 +205,17 @@ def _heat(values: np.ndarray, top: float) -> np.ndarray:
 
 def bev_panel(target: np.ndarray, panels: list[tuple[str, np.ndarray]], uncertainty: np.ndarray | None,
               scale: int = 2) -> np.ndarray:
-    """One row: ground truth, then each (title, probabilities (3, H, W)), then the uncertainty map."""
+    """One row: ground truth, then each (title, probabilities (3, H, W)), then the uncertainty map.
+
+    The uncertainty (the candidates' spread, the largest of the three classes per cell) is drawn on
+    its own scale, 0 to its maximum, which the title gives: the spread is a few hundredths where
+    the map is wrong, which a fixed scale to 0.5 leaves nearly black.
+    """
     tiles = [("ground truth", colour_bev(target))] + [(t, colour_bev(p)) for t, p in panels]
     if uncertainty is not None:
         spread = uncertainty.max(axis=0)
-        tiles.append((f"uncertainty (max {spread.max():.2f})", _heat(spread, 0.5)))
+        top = float(spread.max())
+        tiles.append((f"spread (0 to {top:.3f})", _heat(spread, top)))
     row = []
     for title, tile in tiles:
         big = cv2.resize(tile, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
