@@ -35,8 +35,9 @@ def test_overrides_time_the_ablated_models():
     base = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1)
     ablated = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1,
                           overrides={"context_dilations": ()})
+    configs = shipped_configs()
     for kind, name in (("tvb", "tvb_k4"), ("cvt", "cvt")):
-        blocks = sum(p.numel() for p in build_model(kind, shipped_configs()[kind]).decoder.context.parameters())
+        blocks = sum(p.numel() for p in build_model(kind, configs[kind]).decoder.context.parameters())
         assert blocks > 0 and base["params"][name] - ablated["params"][name] == blocks, kind
     assert ablated["setup"]["overrides"] == {"context_dilations": []}
 
@@ -46,7 +47,8 @@ def test_bench_model_times_the_shipped_architectures():
     from coperc.models import load
     from coperc.models.checkpoint import WEIGHTS_DIR
     result = bench_model(flow_steps=(4,), samples=(1,), repeats=1, warmup=0, threads=1)
+    configs = shipped_configs()
     for kind, name in (("tvb", "tvb_k4"), ("cvt", "cvt")):
         shipped = load(WEIGHTS_DIR / f"{kind}.pt")
-        assert shipped.config == shipped_configs()[kind]
+        assert shipped.config == configs[kind]
         assert result["params"][name] == sum(p.numel() for p in shipped.model.parameters()), kind

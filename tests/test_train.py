@@ -127,9 +127,9 @@ def test_configs_over_the_shipped_tvb_fit_it(name):
     assert config.init_from == "coperc/weights/tvb.pt" and not config.fresh
     model = build_model("coop_tvb" if overrides else "tvb", config.model_config(), config.fusion_spec())
     init_weights(model, ROOT / config.init_from)
-    tvb = model.base if overrides else model
+    started = (model.base if overrides else model).state_dict()
     for key, value in load(ROOT / config.init_from).model.state_dict().items():
-        assert torch.equal(tvb.state_dict()[key], value), key
+        assert torch.equal(started[key], value), key
 
 
 def test_missing_files_are_clear_errors(tmp_path, capsys):
