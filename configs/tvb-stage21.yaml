@@ -1,11 +1,12 @@
 # The twentieth stage's recipe again, from the shipped tvb.pt: the whole model 2000 steps more, with
 # the spatial latent (one z per 2 m cell) and the KL weighted 1e-6, prior and posterior kept. The
-# twenty-first stage ran it from the twentieth in seeds 33 and 34 and shipped their mean (soup21;
-# docs/model-card.md, "Twenty-first stage"); the next TVB stage starts here again, as
-# configs/tvb-stage8.yaml served the eighth to nineteenth stages.
+# twenty-first stage ran it from the twentieth in seeds 33 and 34 and shipped their mean (soup21);
+# the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), each
+# in two seeds averaged, and the twenty-third's mean is shipped (docs/model-card.md). The next TVB
+# stage starts here again, as configs/tvb-stage8.yaml served the eighth to nineteenth stages.
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v3 --seed 33 --out runs/tvb-s21-seed33   # and --seed 34
-#   coperc average runs/tvb-s21-seed33/best.pt runs/tvb-s21-seed34/best.pt --out runs/soup21/best.pt
+#   coperc train --config configs/tvb-stage21.yaml --data data/v4 --seed 39 --out runs/tvb-next-seed39   # and --seed 40
+#   coperc average runs/tvb-next-seed39/best.pt runs/tvb-next-seed40/best.pt --out runs/tvb-next/best.pt
 kind: tvb
 preset: tvb
 model:
