@@ -1,12 +1,13 @@
 # The twentieth stage's recipe again, from the shipped tvb.pt: the whole model 2000 steps more, with
 # the spatial latent (one z per 2 m cell) and the KL weighted 1e-6, prior and posterior kept. The
 # twenty-first stage ran it from the twentieth in seeds 33 and 34 and shipped their mean (soup21);
-# the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), each
-# in two seeds averaged, and the twenty-third's mean is shipped (docs/model-card.md). The next TVB
-# stage starts here again, as configs/tvb-stage8.yaml served the eighth to nineteenth stages.
+# the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), the
+# twenty-fourth on data/v5 (three times), each in two seeds averaged, and the twenty-fourth's mean
+# is shipped (docs/model-card.md). The next TVB stage starts here again, as configs/tvb-stage8.yaml
+# served the eighth to nineteenth stages.
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v4 --seed 39 --out runs/tvb-next-seed39   # and --seed 40
-#   coperc average runs/tvb-next-seed39/best.pt runs/tvb-next-seed40/best.pt --out runs/tvb-next/best.pt
+#   coperc train --config configs/tvb-stage21.yaml --data data/v5 --seed 41 --out runs/tvb-next-seed41   # and --seed 42
+#   coperc average runs/tvb-next-seed41/best.pt runs/tvb-next-seed42/best.pt --out runs/tvb-next/best.pt
 kind: tvb
 preset: tvb
 model:
