@@ -28,10 +28,10 @@ def describe(data: bytes) -> str:
      t, x, y, yaw, *rest) = HEADER.unpack_from(data)
     if magic != b"CPRC":
         return "not a coperc message"
-    if version != 1 or zlib.crc32(data[:92]) != rest[5]:
+    if version != 2 or zlib.crc32(data[:92]) != rest[5]:
         return f"coperc message, version {version}, bad or unknown header"
     shape = "x".join(str(d) for d in rest[:ndim])
-    codec_name = CODECS.get(codec, f"codec{codec}") + "+sparse" * (flags & 1) + "+zlib" * (flags >> 1 & 1)
+    codec_name = CODECS.get(codec, f"codec{codec}") + "+sparse" * (flags & 1) + "+zstd" * (flags >> 1 & 1)
     body_ok = len(data) == 96 + nbytes and zlib.crc32(data[96:]) == rest[4]
     return (f"{KINDS.get(kind, f'kind{kind}'):10s} sender {sender:<3d} frame {frame:<5d} shape {shape:12s} "
             f"{codec_name:14s} t={t:.2f}s pose=({x:.1f},{y:.1f},{yaw:.2f})" + ("" if body_ok else " BAD BODY"))

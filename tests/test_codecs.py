@@ -45,7 +45,7 @@ def test_dense_round_trip_within_bound(spec):
         body = encode(x, spec)
         lo, hi = body_size_bounds(spec, x.shape)
         assert lo <= len(body) <= hi
-        if not spec.deflate:
+        if not spec.zstd:
             assert len(body) == lo == hi
         y = decode(body, spec, x.shape)
         assert y.shape == x.shape and y.dtype == np.float32
@@ -116,11 +116,11 @@ def test_sparse_score_fill_and_index_formats():
         encode(x, spec, score=np.zeros((3, 3)))
 
 
-def test_deflate_is_lossless_on_top():
+def test_zstd_is_lossless_on_top():
     rng = np.random.default_rng(4)
     x = confidence(rng)
     for spec in ALL_SPECS:
-        if spec.deflate:
+        if spec.zstd:
             plain = CodecSpec(spec.value, spec.sparse)
             np.testing.assert_array_equal(decode(encode(x, spec), spec, x.shape),
                                           decode(encode(x, plain), plain, x.shape))
@@ -290,7 +290,7 @@ def test_sparse_choice_equals_every_codec_searched_in_full(seed):
     """The budget stops a finer codec's search once it cannot beat a coarser one's: same choice."""
     rng = np.random.default_rng(seed)
     x = features(rng, (12, 16, 16))
-    if seed % 2:   # few distinct values: runs that deflate well, sizes far from monotone
+    if seed % 2:   # few distinct values: runs that compress well, sizes far from monotone
         x = np.round(x / 8) * 8
     score = np.abs(x).max(axis=0)
     ladder = [s for s in DEFAULT_LADDER if s.sparse]

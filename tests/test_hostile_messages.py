@@ -11,12 +11,12 @@ from __future__ import annotations
 import json
 import math
 import tracemalloc
-import zlib
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import zstandard
 
 import agents.vehicle as vehicle_agent
 import agents.world as world_agent
@@ -275,10 +275,10 @@ def test_ego_report_lists_world_and_vehicle_drops_by_reason(inbox):
 # --- 6. amplification -----------------------------------------------------------------------
 
 def _bomb() -> bytes:
-    """16 kB of uint4+zlib declaring 1 x 3 x 2048 x 5461: 2^25 elements less a few, 128 MiB decoded."""
+    """A few kB of uint4+zstd declaring 1 x 3 x 2048 x 5461: 2^25 elements less a few, 128 MiB decoded."""
     shape = (1, 3, 2048, 5461)
-    codec = CodecSpec(ValueCodec.UINT4, deflate=True)
-    body = zlib.compress(bytes(8 + (math.prod(shape) + 1) // 2), 9)
+    codec = CodecSpec(ValueCodec.UINT4, zstd=True)
+    body = zstandard.ZstdCompressor(level=19).compress(bytes(8 + (math.prod(shape) + 1) // 2))
     assert len(body) < 20_000 and math.prod(shape) <= wire.MAX_ELEMENTS
     return encode_message(run=RUN, sender=1, frame=0, capture_time=0.0, pose=(0.0, 0.0, 0.0),
                           kind=PayloadKind.CANDIDATES, codec=codec, shape=shape, body=body)
@@ -319,16 +319,26 @@ def test_ego_counts_a_payload_key_of_the_wrong_shape(inbox):
     assert inbox.malformed == {"bad_key": 4} and not inbox.messages
 
 
-def test_zlib_body_is_inflated_with_a_bound():
-    body = zlib.compress(bytes(8 << 20), 9)   # 8 MiB of zeros for a 3 x 32 x 32 float32 map (12 kB)
+def test_zstd_body_is_decompressed_with_a_bound():
+    spec, shape = CodecSpec(ValueCodec.FLOAT32, zstd=True), (3, 32, 32)   # 12 kB decompressed at most
+    declared = zstandard.ZstdCompressor(level=19).compress(bytes(8 << 20))   # 8 MiB of zeros, size in the header
+    stream = zstandard.ZstdCompressor(level=19).compressobj()                 # and with no size
+    undeclared = stream.compress(bytes(8 << 20)) + stream.flush()
+    good = encode(np.zeros(shape, np.float32), spec)
     tracemalloc.start()
     try:
-        with pytest.raises(CodecError, match="too long"):
-            decode(body, CodecSpec(ValueCodec.FLOAT32, deflate=True), (3, 32, 32))
+        with pytest.raises(CodecError, match="declares 8388608 bytes, more than the 12288"):
+            decode(declared, spec, shape)
+        with pytest.raises(CodecError, match="does not declare its size"):
+            decode(undeclared, spec, shape)
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
     assert peak < 1 << 20
+    with pytest.raises(CodecError, match="truncated or followed by extra bytes"):
+        decode(good + b"\0", spec, shape)
+    with pytest.raises(CodecError, match="truncated or followed by extra bytes"):
+        decode(good[:-2], spec, shape)
 
 
 # --- 7. bounded buffers ---------------------------------------------------------------------

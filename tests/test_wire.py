@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import zstandard
 
 from coperc.comm.codecs import CodecSpec, ValueCodec, encode
 from coperc.comm.wire import (ERROR_CODES, HEADER, HEADER_SIZE, MAGIC, MAX_ELEMENTS, VERSION, DType,
@@ -64,7 +65,7 @@ def with_body(body, **over):
 def test_header_layout():
     assert HEADER_SIZE == 96
     data = message()
-    assert data[:4] == b"CPRC" and struct.unpack_from("<H", data, 4)[0] == 1
+    assert data[:4] == b"CPRC" and struct.unpack_from("<H", data, 4)[0] == 2
     assert struct.unpack_from("<I", data, 36)[0] == len(data) - 96
     assert struct.unpack_from("<d", data, 40)[0] == 4.2
 
@@ -106,7 +107,7 @@ def test_sender_side_refusals():
 
 
 def test_truncated_at_every_offset():
-    data = message(conf_map((3, 4, 4)), CodecSpec(V.UINT4, sparse=True, deflate=True))
+    data = message(conf_map((3, 4, 4)), CodecSpec(V.UINT4, sparse=True, zstd=True))
     for cut in range(len(data)):
         code = code_of(data[:cut])
         assert code == "truncated"
@@ -145,7 +146,7 @@ def test_every_header_byte_is_protected():
 def test_magic_version_run():
     data = message()
     assert code_of(b"XPRC" + data[4:]) == "bad_magic"
-    assert code_of(raw_header(version=2)) == "bad_version"
+    assert code_of(raw_header(version=1)) == "bad_version"   # zlib bodies: no longer read
     with pytest.raises(WireError, match="run b'run-7f3a', expected 'other'") as info:
         decode(data, run="other")
     assert info.value.code == "wrong_run"
@@ -175,18 +176,21 @@ def test_huge_declarations_never_allocate():
         assert code_of(huge_shape) == "too_large"
         assert code_of(raw_header(kind=3, shape=(64, 1024, 1024, 0), nbytes=2**32 - 1)) == "too_large"
         assert code_of(raw_header(kind=3, shape=(2, 2, 2, 0), nbytes=2**32 - 1), cap=1 << 40) == "bad_length"
-        # A zlib bomb: 10 MB of zeros in about 10 kB, within the deflate bound of a 3 x 64 x 64
-        # uint8 map (12 kB inflated), so it gets past the length check to the inflater.
-        comp = zlib.compressobj(9)
-        chunk = bytes(1 << 20)
-        bomb = b"".join(comp.compress(chunk) for _ in range(10)) + comp.flush()
+        # Two zstd bombs: 10 MB of zeros in a few hundred bytes, within the zstd bound of a
+        # 3 x 64 x 64 uint8 map (12 kB decompressed), so they get past the length check to the
+        # decompressor; one declares its 10 MB, the other no size at all.
+        chunk, bombs = bytes(1 << 20), []
+        for size in (10 << 20, -1):
+            comp = zstandard.ZstdCompressor(level=19).compressobj(size=size)
+            bombs.append(b"".join(comp.compress(chunk) for _ in range(10)) + comp.flush())
         del chunk
         tracemalloc.reset_peak()
-        assert code_of(with_body(bomb, value=3, flags=2, shape=(3, 64, 64, 0))) == "bad_body"
+        for bomb in bombs:
+            assert code_of(with_body(bomb, value=3, flags=2, shape=(3, 64, 64, 0))) == "bad_body"
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert peak < 2 * len(bomb) + 100_000
+    assert peak < 1 << 20   # a tenth of what decompressing either bomb would take
     # The element cap holds for what a small sparse body could otherwise expand into.
     assert MAX_ELEMENTS <= 1 << 25
     body = struct.pack("<IB3xf", 0, 0, 0.0)

@@ -33,13 +33,13 @@ from coperc.comm.wire import HEADER_SIZE, PayloadKind, check_shape
 
 _V = ValueCodec
 DEFAULT_LADDER: tuple[CodecSpec, ...] = (
-    CodecSpec(_V.FLOAT32), CodecSpec(_V.FLOAT32, deflate=True),
-    CodecSpec(_V.FLOAT16), CodecSpec(_V.FLOAT16, deflate=True),
-    CodecSpec(_V.UINT8_CH), CodecSpec(_V.UINT8_CH, deflate=True),
-    CodecSpec(_V.UINT4_CH), CodecSpec(_V.UINT4_CH, deflate=True),
-    CodecSpec(_V.FLOAT16, sparse=True, deflate=True),
-    CodecSpec(_V.UINT8_CH, sparse=True, deflate=True),
-    CodecSpec(_V.UINT4_CH, sparse=True, deflate=True),
+    CodecSpec(_V.FLOAT32), CodecSpec(_V.FLOAT32, zstd=True),
+    CodecSpec(_V.FLOAT16), CodecSpec(_V.FLOAT16, zstd=True),
+    CodecSpec(_V.UINT8_CH), CodecSpec(_V.UINT8_CH, zstd=True),
+    CodecSpec(_V.UINT4_CH), CodecSpec(_V.UINT4_CH, zstd=True),
+    CodecSpec(_V.FLOAT16, sparse=True, zstd=True),
+    CodecSpec(_V.UINT8_CH, sparse=True, zstd=True),
+    CodecSpec(_V.UINT4_CH, sparse=True, zstd=True),
 )
 """Most faithful first; per-tensor quantisation is left out since per-map scales cost 8 bytes
 a map and never do worse."""
@@ -82,13 +82,11 @@ class Decision:
 class EncodingMemo:
     """The bodies already encoded for one array (with its score and fill), whatever the budget.
 
-    `encode_within` gives the same bytes for every limit a body fits in (a deflate stream is fed
+    `encode_within` gives the same bytes for every limit a body fits in (a zstd stream is fed
     in the same chunks and only stopped early when it outgrows the limit), so the memo encodes
     each representation once, in full, and answers every limit by comparing sizes. Use one memo
     per array.
     """
-
-    _NO_LIMIT = 1 << 62   # a limit no body reaches: the bounded path, never stopped early
 
     def __init__(self) -> None:
         self._array: np.ndarray | None = None
@@ -103,14 +101,13 @@ class EncodingMemo:
 
     def within(self, x: np.ndarray, spec: CodecSpec, max_bytes: int | None, **kw: float | np.ndarray) -> bytes | None:
         """`encode_within(x, spec, max_bytes, **kw)`; x is the bound array or a prefix of it (fewer candidates)."""
-        if max_bytes is not None and not spec.deflate and not spec.sparse \
+        if max_bytes is not None and not spec.zstd and not spec.sparse \
                 and body_size_bounds(spec, x.shape)[0] > max_bytes:
             return None   # a dense size is known exactly: no need to encode what cannot fit
-        key = (spec, x.shape, kw.get("threshold"), max_bytes is None)
+        key = (spec, x.shape, kw.get("threshold"))
         body = self._bodies.get(key)
         if body is None:
-            # no limit at all takes zlib's one-shot path, whose bytes may differ from the stream's
-            body = encode_within(x, spec, None if max_bytes is None else self._NO_LIMIT, **kw)
+            body = encode_within(x, spec, None, **kw)
             self._bodies[key] = body
         return body if max_bytes is None or len(body) <= max_bytes else None
 
@@ -147,7 +144,7 @@ def _best_sparse(x: np.ndarray, ladder: Sequence[CodecSpec], body_budget: int | 
         if body is None:
             continue
         # Binary search on the number of distinct scores sent; only sizes actually
-        # measured are accepted, so the result fits even where deflate is not monotone.
+        # measured are accepted, so the result fits even where zstd is not monotone.
         lo, hi, found = 1, levels.size, (1, body)
         while lo < hi and (best is None or hi >= best[0]):
             mid = (lo + hi + 1) // 2
@@ -201,7 +198,7 @@ def choose_representation(array: np.ndarray, kind: PayloadKind, budget_bytes: in
     if hit is not None:
         return dense_decision(x, hit, "")
     if kind == PayloadKind.CANDIDATES and shape[0] > 1:
-        # Fitting is monotone in n (exactly without deflate, nearly with it): binary search for
+        # Fitting is monotone in n (exactly without zstd, nearly with it): binary search for
         # the largest n; every n accepted was measured, so it fits.
         lo, hi, found = 0, shape[0] - 1, None
         while lo < hi:

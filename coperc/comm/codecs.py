@@ -2,7 +2,9 @@
 
 A codec is a `CodecSpec`: a value codec (how each number is stored) plus two optional layers,
 sparse cells (only the cells whose score exceeds a threshold are sent, Where2comm-style) and
-deflate (zlib over the whole body, lossless). Everything a decoder needs beyond the message
+zstd (Zstandard over the whole body, lossless). Zstandard at level 1 is the entropy layer
+because, on this project's payloads, it compresses a little smaller than zlib at its default
+level 6 and about ten times faster: the vehicles fit every payload to seven budgets a frame. Everything a decoder needs beyond the message
 header's shape (quantisation scales, the sparse fill value and cell indices) lives inside the
 body, little-endian. Byte layouts are in docs/wire-format.md.
 
@@ -16,7 +18,7 @@ Error bounds, for a float32 input x (max abs error of one decoded element):
 - uint8 / uint4: scale/2 + max|x| 2^-23 with scale = (max - min) / 255 or / 15 over the tensor
   (per map for the _ch variants); the second term is float32 rounding of the result.
 - sparse: the bound of its value codec on the cells sent; an unsent cell decodes to the fill.
-- deflate: adds no error.
+- zstd: adds no error.
 """
 
 from __future__ import annotations
@@ -24,11 +26,11 @@ from __future__ import annotations
 import enum
 import math
 import struct
-import zlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+import zstandard
 
 from coperc.errors import CopercError
 
@@ -49,8 +51,9 @@ class ValueCodec(enum.IntEnum):
 
 
 SPARSE_FLAG = 0x01
-DEFLATE_FLAG = 0x02
-_KNOWN_FLAGS = SPARSE_FLAG | DEFLATE_FLAG
+ZSTD_FLAG = 0x02
+_KNOWN_FLAGS = SPARSE_FLAG | ZSTD_FLAG
+ZSTD_LEVEL = 1
 
 _LEVELS = {ValueCodec.UINT8: 255, ValueCodec.UINT8_CH: 255, ValueCodec.UINT4: 15, ValueCodec.UINT4_CH: 15}
 _PER_CHANNEL = {ValueCodec.UINT8_CH, ValueCodec.UINT4_CH}
@@ -59,16 +62,16 @@ _FLOAT16_MAX = 65504.0
 
 @dataclass(frozen=True)
 class CodecSpec:
-    """A value codec, optionally on sparse cells and/or under deflate."""
+    """A value codec, optionally on sparse cells and/or under zstd."""
 
     value: ValueCodec
     sparse: bool = False
-    deflate: bool = False
+    zstd: bool = False
 
     @property
     def flags(self) -> int:
         """The codec-flags byte of the wire header."""
-        return (SPARSE_FLAG if self.sparse else 0) | (DEFLATE_FLAG if self.deflate else 0)
+        return (SPARSE_FLAG if self.sparse else 0) | (ZSTD_FLAG if self.zstd else 0)
 
     @classmethod
     def from_wire(cls, value: int, flags: int) -> CodecSpec:
@@ -79,10 +82,10 @@ class CodecSpec:
             raise CodecError(f"unknown value codec {value}") from None
         if flags & ~_KNOWN_FLAGS:
             raise CodecError(f"unknown codec flags 0x{flags:02x}")
-        return cls(codec, bool(flags & SPARSE_FLAG), bool(flags & DEFLATE_FLAG))
+        return cls(codec, bool(flags & SPARSE_FLAG), bool(flags & ZSTD_FLAG))
 
     def __str__(self) -> str:
-        return "+".join([self.value.name.lower()] + ["sparse"] * self.sparse + ["zlib"] * self.deflate)
+        return "+".join([self.value.name.lower()] + ["sparse"] * self.sparse + ["zstd"] * self.zstd)
 
 
 # --- sizes -----------------------------------------------------------------------------------
@@ -106,15 +109,15 @@ def _value_size(value: ValueCodec, maps: int, n: int) -> int:
     return side + (count if _LEVELS[value] == 255 else (count + 1) // 2)
 
 
-def _deflate_bound(n: int) -> int:
-    # zlib's compressBound(): the most a deflate stream of n input bytes can take.
-    return n + (n >> 12) + (n >> 14) + (n >> 25) + 13
+def _zstd_bound(n: int) -> int:
+    # ZSTD_COMPRESSBOUND(n): the most a zstd frame of n input bytes can take.
+    return n + (n >> 8) + ((128 * 1024 - n) >> 11 if n < 128 * 1024 else 0)
 
 
 def body_size_bounds(spec: CodecSpec, shape: Sequence[int]) -> tuple[int, int]:
     """Smallest and largest body (bytes) a valid encoding of an array of `shape` can have.
 
-    Dense bodies without deflate have one exact size; the wire layer rejects a declared byte
+    Dense bodies without zstd have one exact size; the wire layer rejects a declared byte
     count outside these bounds before reading anything.
     """
     shape = _check_shape(spec, shape)
@@ -126,8 +129,8 @@ def body_size_bounds(spec: CodecSpec, shape: Sequence[int]) -> tuple[int, int]:
         hi = _SPARSE_HEAD.size + max(4 * cells, (cells + 7) // 8) + _value_size(spec.value, maps, cells)
     else:
         lo = hi = _value_size(spec.value, _maps(shape), size // _maps(shape))
-    if spec.deflate:
-        return 0, _deflate_bound(hi)
+    if spec.zstd:
+        return 0, _zstd_bound(hi)
     return lo, hi
 
 
@@ -333,34 +336,36 @@ def _as_float32(array: np.ndarray) -> np.ndarray:
     return x
 
 
-def _deflate(inner: bytes, level: int, max_bytes: int | None) -> bytes | None:
-    if max_bytes is None:
-        return zlib.compress(inner, level)
-    # Stream in chunks and give up as soon as the output passes the limit: a hopeless large
-    # array then costs about as much as the budget, not a whole compression.
-    comp = zlib.compressobj(level)
+def _compress(inner: bytes, max_bytes: int | None) -> bytes | None:
+    """inner as one zstd frame (its size in the frame header), or None once it outgrows max_bytes.
+
+    Always streamed in the same chunks, so a body's bytes do not depend on the limit: a hopeless
+    large array costs about as much as the budget, not a whole compression.
+    """
+    data = memoryview(inner)
+    comp = zstandard.ZstdCompressor(level=ZSTD_LEVEL).compressobj(size=len(data))
     out = []
     size = 0
     chunk = 1 << 18
-    for start in range(0, len(inner), chunk):
-        piece = comp.compress(inner[start:start + chunk])
+    for start in range(0, len(data), chunk):
+        piece = comp.compress(data[start:start + chunk])
         size += len(piece)
-        if size > max_bytes:
+        if max_bytes is not None and size > max_bytes:
             return None
         out.append(piece)
     out.append(comp.flush())
     size += len(out[-1])
-    return b"".join(out) if size <= max_bytes else None
+    return b"".join(out) if max_bytes is None or size <= max_bytes else None
 
 
 def encode_within(array: np.ndarray, spec: CodecSpec, max_bytes: int | None, *, threshold: float = 0.5,
-                  score: np.ndarray | None = None, fill: float = 0.0, level: int = 6) -> bytes | None:
+                  score: np.ndarray | None = None, fill: float = 0.0) -> bytes | None:
     """Encode like `encode`, but return None (cheaply) when the body would exceed `max_bytes`."""
     x = _as_float32(array)
     _check_shape(spec, x.shape)
     if not math.isfinite(fill) or abs(fill) > np.finfo(np.float32).max:
         raise CodecError(f"fill value {fill} must be a finite float32")
-    if max_bytes is not None and not spec.deflate and not spec.sparse:
+    if max_bytes is not None and not spec.zstd and not spec.sparse:
         # Dense sizes are known exactly: skip the work when it cannot fit.
         if body_size_bounds(spec, x.shape)[0] > max_bytes:
             return None
@@ -368,23 +373,39 @@ def encode_within(array: np.ndarray, spec: CodecSpec, max_bytes: int | None, *, 
         inner = _encode_sparse(x, spec.value, threshold, score, fill)
     else:
         inner = _encode_values(x.reshape(_maps(x.shape), -1), spec.value)
-    if spec.deflate:
-        return _deflate(inner, level, max_bytes)
+    if spec.zstd:
+        return _compress(inner, max_bytes)
     return inner if max_bytes is None or len(inner) <= max_bytes else None
 
 
 def encode(array: np.ndarray, spec: CodecSpec, *, threshold: float = 0.5, score: np.ndarray | None = None,
-           fill: float = 0.0, level: int = 6) -> bytes:
+           fill: float = 0.0) -> bytes:
     """Encode a finite float array (stored as float32) into a body for `spec`.
 
     Sparse only: cells (the last two axes) whose `score` exceeds `threshold` are sent; `score`
     is an (H, W) map and defaults to the array's max over all other axes (right for confidence
     maps; for features pass a confidence map of the same grid). Unsent cells decode to `fill`.
-    `level` is the zlib level when `spec.deflate`.
     """
-    body = encode_within(array, spec, None, threshold=threshold, score=score, fill=fill, level=level)
+    body = encode_within(array, spec, None, threshold=threshold, score=score, fill=fill)
     assert body is not None  # no limit given
     return body
+
+
+def _decompress(buf: memoryview, inner_max: int) -> bytes:
+    """The one zstd frame `buf` holds; its declared size is checked against inner_max before
+    anything is allocated, and a truncated frame or bytes after it are refused."""
+    try:
+        declared = zstandard.frame_content_size(buf)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"zstd frame header is corrupt: {exc}") from None
+    if declared < 0:
+        raise CodecError("zstd frame does not declare its size")
+    if declared > inner_max:
+        raise CodecError(f"zstd frame declares {declared} bytes, more than the {inner_max} of the largest valid body")
+    try:
+        return zstandard.ZstdDecompressor().decompress(buf, allow_extra_data=False)
+    except zstandard.ZstdError as exc:
+        raise CodecError(f"zstd frame is corrupt, truncated or followed by extra bytes: {exc}") from None
 
 
 def decode(body: bytes | memoryview, spec: CodecSpec, shape: Sequence[int],
@@ -397,17 +418,8 @@ def decode(body: bytes | memoryview, spec: CodecSpec, shape: Sequence[int],
     """
     shape = _check_shape(spec, shape)
     buf = memoryview(body).cast("B")
-    if spec.deflate:
-        inner_max = body_size_bounds(CodecSpec(spec.value, spec.sparse), shape)[1]
-        inflater = zlib.decompressobj()
-        try:
-            # One byte over the largest valid body: a longer stream is refused, not inflated.
-            raw = inflater.decompress(buf, inner_max + 1)
-        except zlib.error as exc:
-            raise CodecError(f"deflate stream is corrupt: {exc}") from None
-        if not inflater.eof or inflater.unconsumed_tail or inflater.unused_data or len(raw) > inner_max:
-            raise CodecError("deflate stream is truncated, too long or followed by extra bytes")
-        buf = memoryview(raw)
+    if spec.zstd:
+        buf = memoryview(_decompress(buf, body_size_bounds(CodecSpec(spec.value, spec.sparse), shape)[1]))
     if spec.sparse:
         out = _decode_sparse(buf, spec.value, shape)
     else:

@@ -21,7 +21,7 @@ from coperc.comm.codecs import CodecError, CodecSpec, body_size_bounds, decode
 from coperc.errors import CopercError
 
 MAGIC = b"CPRC"
-VERSION = 1
+VERSION = 2
 RUN_ID_BYTES = 16
 MAX_DIMS = 4
 MAX_ELEMENTS = 1 << 25

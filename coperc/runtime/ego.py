@@ -154,7 +154,7 @@ class EgoNode:
                 self._transmit(setting, kind, frame, ego_cav, ego, received)
                 arrived_by_kind[kind] = []
                 for sender, newest in self._newest_arrived(setting, kind, ego_cav, frame.time, deadline):
-                    # Keyed by content: lossless codecs at several levels (float32, float32+zlib)
+                    # Keyed by content: lossless codecs at several levels (float32, float32+zstd)
                     # decode to the same array, and those settings then fuse once.
                     msg = newest.message
                     if id(msg) not in names:
