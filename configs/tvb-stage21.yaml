@@ -2,13 +2,14 @@
 # the spatial latent (one z per 2 m cell) and the KL weighted 1e-6, prior and posterior kept. The
 # twenty-first stage ran it from the twentieth in seeds 33 and 34 and shipped their mean (soup21);
 # the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), the
-# twenty-fourth on data/v5 (three times) and the twenty-fifth on data/v6 (the highway three times
-# too), each in two seeds averaged; the shipped tvb.pt is the mean of the twenty-fourth's and the
-# twenty-fifth's means (docs/model-card.md). The next TVB stage starts here again, as
-# configs/tvb-stage8.yaml served the eighth to nineteenth stages.
+# twenty-fourth on data/v5 (three times), the twenty-fifth and twenty-sixth on data/v6 (the highway
+# three times too), each in two seeds averaged; the shipped tvb.pt is the twenty-sixth's mean
+# averaged with its start, the twenty-fifth's (docs/model-card.md). The next TVB stage starts here
+# again, as configs/tvb-stage8.yaml served the eighth to nineteenth stages.
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v6 --seed 43 --out runs/tvb-next-seed43   # and --seed 44
-#   coperc average runs/tvb-next-seed43/best.pt runs/tvb-next-seed44/best.pt --out runs/tvb-next/best.pt
+#   coperc train --config configs/tvb-stage21.yaml --data data/v6 --seed 45 --out runs/tvb-next-seed45   # and --seed 46
+#   coperc average runs/tvb-next-seed45/best.pt runs/tvb-next-seed46/best.pt --out runs/tvb-next/best.pt
+#   coperc average coperc/weights/tvb.pt runs/tvb-next/best.pt --out runs/tvb-next-soup/best.pt
 kind: tvb
 preset: tvb
 model:
