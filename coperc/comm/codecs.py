@@ -2,11 +2,13 @@
 
 A codec is a `CodecSpec`: a value codec (how each number is stored) plus two optional layers,
 sparse cells (only the cells whose score exceeds a threshold are sent, Where2comm-style) and
-zstd (Zstandard over the whole body, lossless). Zstandard at level 1 is the entropy layer
-because, on this project's payloads, it compresses a little smaller than zlib at its default
-level 6 and about ten times faster: the vehicles fit every payload to seven budgets a frame. Everything a decoder needs beyond the message
+zstd (Zstandard over the whole body, lossless). Everything a decoder needs beyond the message
 header's shape (quantisation scales, the sparse fill value and cell indices) lives inside the
 body, little-endian. Byte layouts are in docs/wire-format.md.
+
+Zstandard at level 1 is the lossless layer because, on this project's payloads, it compresses
+as small as zlib at level 6 (within 1 %) about ten times faster, and the vehicles fit every
+payload to seven budgets a frame (benchmarks/bench_compress.py).
 
 "Map" below means one 2-D slice over the last two axes: an array of shape (..., H, W) holds
 prod(...) maps of H x W cells (a 1-D or 2-D array is one map). Per-channel quantisation keeps
