@@ -6,6 +6,9 @@
 # that "TVB ahead of CVT" is judged against a baseline trained as long (docs/model-card.md,
 # "CVT trained as long as TVB").
 #
+# It ran from the fourth-stage cvt.pt; the cvt.pt shipped since 2026-12-24 is its result trained further
+# on data/v6 (configs/cvt-stage27.yaml).
+#
 #   coperc train --config configs/cvt-context.yaml --data data/v3 --out runs/cvt-context
 kind: cvt
 preset: cvt

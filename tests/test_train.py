@@ -118,14 +118,16 @@ def test_every_shipped_config_loads(path):
     assert config.steps >= 1
 
 
-@pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml"])
-def test_configs_over_the_shipped_tvb_fit_it(name):
-    """The cooperative TVBs and the next TVB stage start from the shipped tvb.pt: their model
-    config must be that TVB's, or `coperc train` refuses its weights (a new tvb.pt needs them edited)."""
+@pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml", "cvt-stage27.yaml"])
+def test_configs_over_the_shipped_weights_fit_them(name):
+    """The cooperative TVBs and the next TVB and CVT stages start from the shipped tvb.pt or cvt.pt:
+    their model config must be that checkpoint's, or `coperc train` refuses its weights (new
+    shipped weights need them edited)."""
     overrides = {"fusion": "fcooper"} if name.startswith("coop") else None
     config = load_train_config(ROOT / "configs" / name, overrides)
-    assert config.init_from == "coperc/weights/tvb.pt" and not config.fresh
-    model = build_model("coop_tvb" if overrides else "tvb", config.model_config(), config.fusion_spec())
+    kind = "cvt" if name.startswith("cvt") else "tvb"
+    assert config.init_from == f"coperc/weights/{kind}.pt" and not config.fresh
+    model = build_model("coop_tvb" if overrides else kind, config.model_config(), config.fusion_spec())
     init_weights(model, ROOT / config.init_from)
     started = (model.base if overrides else model).state_dict()
     for key, value in load(ROOT / config.init_from).model.state_dict().items():
