@@ -125,9 +125,8 @@ def test_configs_over_the_shipped_weights_fit_them(name):
     shipped weights need them edited)."""
     overrides = {"fusion": "fcooper"} if name.startswith("coop") else None
     config = load_train_config(ROOT / "configs" / name, overrides)
-    kind = "cvt" if name.startswith("cvt") else "tvb"
-    assert config.init_from == f"coperc/weights/{kind}.pt" and not config.fresh
-    model = build_model("coop_tvb" if overrides else kind, config.model_config(), config.fusion_spec())
+    assert config.init_from == f"coperc/weights/{config.kind}.pt" and not config.fresh
+    model = build_model(config.model_kind, config.model_config(), config.fusion_spec())
     init_weights(model, ROOT / config.init_from)
     started = (model.base if overrides else model).state_dict()
     for key, value in load(ROOT / config.init_from).model.state_dict().items():
