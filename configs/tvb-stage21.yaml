@@ -3,13 +3,12 @@
 # twenty-first stage ran it from the twentieth in seeds 33 and 34 and shipped their mean (soup21);
 # the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), the
 # twenty-fourth on data/v5 (three times), the twenty-fifth and twenty-sixth on data/v6 (the highway
-# three times too), each in two seeds averaged; the shipped tvb.pt is the twenty-sixth's mean
-# averaged with its start, the twenty-fifth's. The twenty-seventh ran it on data/v7 (32 rainy
-# highway episodes more) in seeds 45 and 46; its mean averaged with tvb.pt is checkpoints/tvb-next.pt,
-# ahead of tvb.pt on the validate splits and not yet shipped (docs/model-card.md). The next TVB
-# stage starts here again, as configs/tvb-stage8.yaml served the eighth to nineteenth stages:
+# three times too), each in two seeds averaged. The twenty-seventh ran it on data/v7 (32 rainy
+# highway episodes more) in seeds 45 and 46; the shipped tvb.pt is their mean averaged with its
+# start, soup26 (docs/model-card.md). The next TVB stage starts here again, as
+# configs/tvb-stage8.yaml served the eighth to nineteenth stages:
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v7 --seed 47 --out runs/tvb-next-seed47   # and --seed 48
+#   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 47 --out runs/tvb-next-seed47   # and --seed 48
 #   coperc average runs/tvb-next-seed47/best.pt runs/tvb-next-seed48/best.pt --out runs/tvb-next/best.pt
 #   coperc average coperc/weights/tvb.pt runs/tvb-next/best.pt --out runs/tvb-next-soup/best.pt
 kind: tvb
