@@ -1,0 +1,21 @@
+# The CVT baseline given the data TVB's twenty-seventh stage had: cvt.pt 1000 steps more at batch 8
+# (8000 samples, as many as one TVB stage of 2000 steps at batch 4) on data/v7, which is data/v6
+# plus 32 rainy highway episodes. Two seeds, averaged; docs/model-card.md ("CVT on the rainy
+# highway too") says which of their mean and its mean with the start is shipped, and why.
+#
+#   coperc train --config configs/cvt-stage28.yaml --data data/v7 --seed 9 --out runs/cvt-s28-seed9   # and --seed 10
+#   coperc average runs/cvt-s28-seed9/best.pt runs/cvt-s28-seed10/best.pt --out runs/cvt-s28/best.pt
+kind: cvt
+preset: cvt
+model: {}
+init_from: coperc/weights/cvt.pt
+steps: 1000
+batch_size: 8
+lr: 0.0005
+warmup_steps: 50
+val_every: 250
+val_limit: 0
+val_samples: 4
+seed: 9
+threads: 1
+vehicle_target: visible
