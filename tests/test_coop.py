@@ -18,6 +18,7 @@ from coperc.data.groups import GroupsInMemory
 from coperc.models.feature_fusion import KNOWN_FEATURE_FUSIONS
 from coperc.geometry import pose_matrix
 from coperc.models import PRESETS, CheckpointError, CooperativeTVB, ModelConfig, build_model, load, save
+from coperc.models.checkpoint import WEIGHTS_DIR, load_cooperative, shipped_coop_checkpoint
 from coperc.models.tvb import TVB
 from coperc.sim.camera import CameraRig
 
@@ -249,6 +250,14 @@ def test_checkpoint_over_a_base_stores_only_what_changed(tmp_path):
         copy = base.parent / "coop-attfuse.pt"
         copy.write_bytes(path.read_bytes())
         assert torch.equal(_run(load(copy).model, batch)["fused"], expected)
+        # ... and so it does when the base was copied in under another name (a trained TVB
+        # becoming coperc/weights/tvb.pt): by its sha256
+        shipped = tmp_path / "shipped"
+        shipped.mkdir()
+        (shipped / "other.pt").write_bytes(b"not this one")
+        (shipped / "renamed-tvb.pt").write_bytes(base.read_bytes())
+        (shipped / "coop-attfuse.pt").write_bytes(path.read_bytes())
+        assert torch.equal(_run(load(shipped / "coop-attfuse.pt").model, batch)["fused"], expected)
 
     with torch.no_grad():
         tvb.encoder.query.add_(1.0)
@@ -337,3 +346,13 @@ def test_train_with_channel_augmentation(tiny_data, tiny_model, tmp_path, capsys
     assert main(["train", "--config", str(config), "--data", str(tiny_data), "--out", str(out),
                  "--fusion", "disconet"]) == 2
     assert "augment_loss in [0, 1)" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("fusion", sorted(KNOWN_FEATURE_FUSIONS))
+def test_the_shipped_cooperative_weights_load_over_the_shipped_tvb(fusion):
+    """What `coperc run` loads by default: each shipped coop-*.pt finds its frozen parts in the
+    shipped tvb.pt (by path, name or sha256) and decodes that encoder's features."""
+    tvb = load(WEIGHTS_DIR / "tvb.pt").model
+    model = load_cooperative(shipped_coop_checkpoint(fusion), fusion, tvb, "tvb.pt")
+    assert model.fusion_name == fusion
+

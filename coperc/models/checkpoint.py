@@ -11,8 +11,9 @@ there (a coop_tvb file without a known fusion name is a CheckpointError).
 A checkpoint trained with some TVB parts frozen (`TrainConfig.freeze`) stores only the weights
 training changed. `extra["base"] = {"path", "sha256", "parts"}` names the checkpoint the frozen
 parts come from: `load` reads them from that file (looked up by the stored path relative to
-this checkpoint's folder, then by its file name beside this checkpoint, so a trained file can be
-copied next to its base) after checking its sha256, so a retrained or edited base is an error,
+this checkpoint's folder, then by its file name beside this checkpoint, then by its sha256 among
+the checkpoints beside it, so a trained file can be copied next to its base under any name) after
+checking its sha256, so a retrained or edited base is an error,
 not a silently different model. This keeps each shipped cooperative model to its own few
 hundred kB over the one shared `tvb.pt` whose encoder every vehicle runs.
 """
@@ -200,9 +201,14 @@ def load_cooperative(path: str | Path, fusion: str, base: TVB, base_name: str) -
 
 def base_file(path: Path, base: dict[str, Any]) -> Path:
     """The file the frozen parts of checkpoint `path` come from (`extra["base"]` names it): its
-    stored path relative to `path`'s folder, else a file of that name beside `path`."""
+    stored path relative to `path`'s folder, else a file of that name beside `path`, else any
+    checkpoint beside `path` with the stored sha256 (a base copied in under another name, as a
+    trained TVB becomes coperc/weights/tvb.pt)."""
     candidates = [path.parent / base["path"], path.parent / Path(base["path"]).name]
     found = next((c for c in candidates if c.is_file()), None)
+    if found is None:
+        found = next((c for c in sorted(path.parent.glob("*.pt"))
+                      if c != path and file_sha256(c) == base["sha256"]), None)
     if found is None:
         raise CheckpointError(f"{path}: its frozen parts {base['parts']} come from {base['path']} "
                               f"(relative to {path.parent}), which is not there, nor beside it")
