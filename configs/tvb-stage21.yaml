@@ -4,12 +4,13 @@
 # the twenty-second and twenty-third ran it on data/v4 (the roundabout drawn twice as often), the
 # twenty-fourth on data/v5 (three times), the twenty-fifth and twenty-sixth on data/v6 (the highway
 # three times too), each in two seeds averaged. The twenty-seventh ran it on data/v7 (32 rainy
-# highway episodes more) in seeds 45 and 46; the shipped tvb.pt is their mean averaged with its
-# start, soup26 (docs/model-card.md). The next TVB stage starts here again, as
+# highway episodes more) in seeds 45 and 46, the twenty-eighth on data/v8 (32 rainy roundabout and
+# 32 rainy merge episodes more) in seeds 47 and 48; the shipped tvb.pt is the twenty-eighth's mean
+# averaged with its start, soup27 (docs/model-card.md). The next TVB stage starts here again, as
 # configs/tvb-stage8.yaml served the eighth to nineteenth stages:
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 47 --out runs/tvb-next-seed47   # and --seed 48
-#   coperc average runs/tvb-next-seed47/best.pt runs/tvb-next-seed48/best.pt --out runs/tvb-next/best.pt
+#   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 49 --out runs/tvb-next-seed49   # and --seed 50
+#   coperc average runs/tvb-next-seed49/best.pt runs/tvb-next-seed50/best.pt --out runs/tvb-next/best.pt
 #   coperc average coperc/weights/tvb.pt runs/tvb-next/best.pt --out runs/tvb-next-soup/best.pt
 kind: tvb
 preset: tvb
