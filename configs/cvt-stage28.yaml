@@ -7,10 +7,13 @@
 #   coperc average runs/cvt-s28-seed9/best.pt runs/cvt-s28-seed10/best.pt --out runs/cvt-s28/best.pt
 #   coperc average coperc/weights/cvt.pt runs/cvt-s28/best.pt --out runs/cvt-s28soup/best.pt
 #
-# The next CVT stage runs it again from the shipped cvt.pt on data/v8, the data of TVB's
-# twenty-eighth stage (its seed 12 alone was measured, docs/model-card.md, "Twenty-eighth stage"):
+# The next CVT stage ran it again from the shipped cvt.pt on data/v8, the data of TVB's
+# twenty-eighth stage; the mean of its two seeds averaged with cvt.pt is checkpoints/cvt-next.pt,
+# read on the validate splits only (docs/model-card.md, "Twenty-eighth stage"):
 #
-#   coperc train --config configs/cvt-stage28.yaml --data data/v8 --seed 11 --out runs/cvt-next-seed11   # and --seed 12
+#   coperc train --config configs/cvt-stage28.yaml --data data/v8 --seed 11 --out runs/cvt-s29-seed11   # and --seed 12
+#   coperc average runs/cvt-s29-seed11/best.pt runs/cvt-s29-seed12/best.pt --out runs/cvt-s29/best.pt
+#   coperc average coperc/weights/cvt.pt runs/cvt-s29/best.pt --out runs/cvt-s29soup/best.pt
 kind: cvt
 preset: cvt
 model: {}
