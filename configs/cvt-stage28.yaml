@@ -9,7 +9,7 @@
 #
 # The next CVT stage ran it again from the shipped cvt.pt on data/v8, the data of TVB's
 # twenty-eighth stage; the mean of its two seeds averaged with cvt.pt is checkpoints/cvt-next.pt,
-# read on the validate splits only (docs/model-card.md, "Twenty-eighth stage"):
+# not shipped yet (docs/model-card.md, "Twenty-eighth stage"):
 #
 #   coperc train --config configs/cvt-stage28.yaml --data data/v8 --seed 11 --out runs/cvt-s29-seed11   # and --seed 12
 #   coperc average runs/cvt-s29-seed11/best.pt runs/cvt-s29-seed12/best.pt --out runs/cvt-s29/best.pt
