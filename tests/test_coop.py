@@ -355,4 +355,3 @@ def test_the_shipped_cooperative_weights_load_over_the_shipped_tvb(fusion):
     tvb = load(WEIGHTS_DIR / "tvb.pt").model
     model = load_cooperative(shipped_coop_checkpoint(fusion), fusion, tvb, "tvb.pt")
     assert model.fusion_name == fusion
-

@@ -118,7 +118,8 @@ def test_every_shipped_config_loads(path):
     assert config.steps >= 1
 
 
-@pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml", "cvt-stage27.yaml", "cvt-stage28.yaml"])
+@pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml",
+                                  "cvt-stage27.yaml", "cvt-stage28.yaml"])
 def test_configs_over_the_shipped_weights_fit_them(name):
     """The cooperative TVBs and the next TVB and CVT stages start from the shipped tvb.pt or cvt.pt:
     their model config must be that checkpoint's, or `coperc train` refuses its weights (new
