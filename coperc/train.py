@@ -397,19 +397,19 @@ def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, 
 # Inference never runs the image head, so a target without one drops a source's.
 TRAINING_ONLY_PREFIX = "encoder.image_head."
 # Parts a model may have that an earlier checkpoint lacks. Each starts at the target's own
-# weights: the decoder's context blocks begin as the identity (decoder.py, ContextBlock), and the
-# image head only adds training losses (image_head.py), so the target begins as the source.
+# weights: the decoder's context blocks begin as the identity (decoder.py, ContextBlock), so blocks
+# appended after a checkpoint's own change nothing either, and the image head only adds training
+# losses (image_head.py), so the target begins as the source.
 NEW_PART_PREFIXES = ("decoder.context.", TRAINING_ONLY_PREFIX)
 
 
 def with_new_parts(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:
-    """`state` of a checkpoint, fitted to `target`: each of NEW_PART_PREFIXES' parts that `target`
-    has and `state` lacks starts at `target`'s own weights, and a training-only part that `target`
-    lacks is left out."""
+    """`state` of a checkpoint, fitted to `target`: every weight of NEW_PART_PREFIXES' parts that
+    `target` has and `state` lacks (a whole part, or context blocks past the checkpoint's last)
+    starts at `target`'s own value, and a training-only part that `target` lacks is left out."""
     own = target.state_dict()
     for prefix in NEW_PART_PREFIXES:
-        if not any(k.startswith(prefix) for k in state):
-            state = {**state, **{k: v for k, v in own.items() if k.startswith(prefix)}}
+        state = {**state, **{k: v for k, v in own.items() if k.startswith(prefix) and k not in state}}
     if not any(k.startswith(TRAINING_ONLY_PREFIX) for k in own):
         state = {k: v for k, v in state.items() if not k.startswith(TRAINING_ONLY_PREFIX)}
     return state

@@ -581,6 +581,30 @@ def test_new_context_blocks_start_a_trained_tvb_unchanged_and_then_learn(tmp_pat
     assert reached[3, 3] and not reached[0, 4] and not reached[4, 0]  # a 3x3 at dilation 1, then at 2
 
 
+def test_a_context_block_appended_to_a_trained_tvb_starts_it_unchanged(tmp_path):
+    """A TVB with one context block more than its checkpoint (dilations 1, 2 -> 1, 2, 4) keeps the
+    checkpoint's blocks, gets the new one at its identity start, and gives the source's outputs;
+    a checkpoint with more blocks than the model is still refused."""
+    from coperc.train import TrainConfigError, init_weights
+    torch.manual_seed(0)
+    two = dataclasses.replace(SMALL, context_dilations=(1, 2))
+    source = build_model("tvb", two).eval()
+    for block in source.decoder.context:  # trained blocks: not the identity
+        torch.nn.init.normal_(block.body[-1].weight, std=0.1)
+    save(tmp_path / "tvb.pt", source, two)
+    target = build_model("tvb", dataclasses.replace(SMALL, context_dilations=(1, 2, 4))).eval()
+    init_weights(target, tmp_path / "tvb.pt")
+    torch.testing.assert_close(target.decoder.context[1].body[-1].weight, source.decoder.context[1].body[-1].weight)
+    x = torch.randn(1, SMALL.embed_dim, 8, 8)
+    with torch.no_grad():
+        a = target.decode(x, {}, samples=3, generator=torch.Generator().manual_seed(1))
+        b = source.decode(x, {}, samples=3, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a["candidates"], b["candidates"])
+    one = build_model("tvb", dataclasses.replace(SMALL, context_dilations=(1,)))
+    with pytest.raises(TrainConfigError, match="do not fit"):
+        init_weights(one, tmp_path / "tvb.pt")
+
+
 def test_an_image_head_is_added_to_and_dropped_from_a_trained_tvb_without_changing_it(tmp_path):
     """A TVB trained with image supervision starts from a checkpoint without the head (which gets
     the target's own start), and a plain TVB from one with it (the head is left out): the BEV
