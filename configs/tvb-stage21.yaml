@@ -5,12 +5,13 @@
 # twenty-fourth on data/v5 (three times), the twenty-fifth and twenty-sixth on data/v6 (the highway
 # three times too), each in two seeds averaged. The twenty-seventh ran it on data/v7 (32 rainy
 # highway episodes more) in seeds 45 and 46, the twenty-eighth on data/v8 (32 rainy roundabout and
-# 32 rainy merge episodes more) in seeds 47 and 48; the shipped tvb.pt is the twenty-eighth's mean
-# averaged with its start, soup27 (docs/model-card.md). The next TVB stage starts here again, as
-# configs/tvb-stage8.yaml served the eighth to nineteenth stages:
+# 32 rainy merge episodes more) in seeds 47 and 48, the twenty-ninth on data/v8 again in seeds 49
+# and 50; the shipped tvb.pt is the twenty-ninth's mean averaged with its start, soup28
+# (docs/model-card.md). The next TVB stage starts here again, as configs/tvb-stage8.yaml served
+# the eighth to nineteenth stages:
 #
-#   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 49 --out runs/tvb-next-seed49   # and --seed 50
-#   coperc average runs/tvb-next-seed49/best.pt runs/tvb-next-seed50/best.pt --out runs/tvb-next/best.pt
+#   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 51 --out runs/tvb-next-seed51   # and --seed 52
+#   coperc average runs/tvb-next-seed51/best.pt runs/tvb-next-seed52/best.pt --out runs/tvb-next/best.pt
 #   coperc average coperc/weights/tvb.pt runs/tvb-next/best.pt --out runs/tvb-next-soup/best.pt
 kind: tvb
 preset: tvb
