@@ -5,6 +5,12 @@
 # TVB, 60 m for CVT on a 64 m grid. TVB trails CVT on drivable area and lanes, most in rain and
 # at night, where a wider view of the road helps most. The block at dilation 8 widens TVB's to 31
 # cells, 62 m. It starts as the identity (decoder.py, ContextBlock), so step 0 is the shipped TVB.
+# Result, seeds 49 and 50 from soup28 on data/v8, each paired with its control on the 16-episode
+# validate splits (docs/model-card.md, "Twenty-ninth stage"): no difference that both seeds
+# agree on, but for the highway's drivable area and lanes (+0.001 to +0.003); the seeds' mean
+# averaged with soup28 was behind the control's on 5 of the 12 class-splits, by at most 0.003,
+# and ahead on none. The roundabout's drivable area at night in rain, 0.048 behind CVT, moved
+# by +0.003. A wider view is not what TVB lacks there; not shipped.
 #
 #   coperc train --config configs/tvb-context8.yaml --data data/v8 --seed 49 --out runs/tvb-c8-seed49   # and --seed 50
 #   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 49 --out runs/tvb-next-seed49   # the control
