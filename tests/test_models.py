@@ -15,7 +15,7 @@ from coperc.models import PRESETS, CheckpointError, ModelConfig, build_model, lo
 from coperc.models.cflow import (ConditionalPlanarFlow, LatentEncoder, gaussian_kl, gaussian_log_prob,
                                  gaussian_sample, planar_reparameterise, planar_step)
 from coperc.models.baf import BevAttentionFusion
-from coperc.models.head import CoarseLatentHead, LatentHead, bilinear_matrix
+from coperc.models.head import CoarseLatentHead, LatentHead, bilinear_matrix, latent_rows, upsample_rows
 from coperc.models.losses import kl_terms
 from coperc.models.tvb import spread
 from coperc.sim.camera import CameraRig
@@ -302,6 +302,26 @@ def test_bilinear_matrix_is_interpolates_bilinear_upsampling(size_in, factor):
     v = torch.randn(2, 3, size_in, size_in + 2)
     up = bilinear_matrix(size_in, factor) @ v @ bilinear_matrix(size_in + 2, factor).T
     torch.testing.assert_close(up, F.interpolate(v, scale_factor=factor, mode="bilinear", align_corners=False))
+
+
+@pytest.mark.parametrize("size_in,factor", [(1, 4), (3, 2), (8, 4), (5, 8), (6, 3)])
+def test_upsample_rows_is_the_bilinear_matrix_with_and_without_autograd(size_in, factor):
+    v = torch.randn(2, 3, size_in, 7, dtype=torch.float64)
+    expected = bilinear_matrix(size_in, factor).double() @ v
+    with torch.no_grad():                                     # each phase written in place
+        torch.testing.assert_close(upsample_rows(v, factor), expected)
+    v.requires_grad_(True)                                    # the phases stacked, for autograd
+    torch.testing.assert_close(upsample_rows(v, factor), expected)
+    assert torch.autograd.gradcheck(lambda x: upsample_rows(x, factor), (v,))
+
+
+def test_latent_rows_give_each_cell_its_own_latent_in_row_major_order():
+    z = torch.randn(2, 3, 4, 5, 6)                            # (B, N, h, w, D) on the head's own grid
+    rows = latent_rows(z, 4, 5)
+    assert rows.shape == (2, 3, 20, 6)
+    torch.testing.assert_close(rows[:, :, 2 * 5 + 3], z[:, :, 2, 3])
+    coarse = latent_rows(z[:, :, ::2, ::2], 4, 6)             # another grid: resized bilinearly
+    assert coarse.shape == (2, 3, 24, 6)
 
 
 def test_coarse_head_is_the_mean_mlp_plus_an_upsampled_residual_per_sample():
