@@ -397,10 +397,11 @@ def coarse_head_state(state: dict[str, torch.Tensor], target: TVB) -> dict[str, 
 # Inference never runs the image head, so a target without one drops a source's.
 TRAINING_ONLY_PREFIX = "encoder.image_head."
 # Parts a model may have that an earlier checkpoint lacks. Each starts at the target's own
-# weights: the decoder's context blocks begin as the identity (decoder.py, ContextBlock), so blocks
-# appended after a checkpoint's own change nothing either, and the image head only adds training
-# losses (image_head.py), so the target begins as the source.
-NEW_PART_PREFIXES = ("decoder.context.", TRAINING_ONLY_PREFIX)
+# weights: the decoder's context blocks and the encoder's global layers begin as the identity
+# (decoder.py, ContextBlock; attention.py, CrossViewAttention starts_at_zero), so blocks appended
+# after a checkpoint's own change nothing either, and the image head only adds training losses
+# (image_head.py), so the target begins as the source.
+NEW_PART_PREFIXES = ("decoder.context.", "encoder.global_layers.", TRAINING_ONLY_PREFIX)
 
 
 def with_new_parts(state: dict[str, torch.Tensor], target: torch.nn.Module) -> dict[str, torch.Tensor]:

@@ -625,6 +625,27 @@ def test_a_context_block_appended_to_a_trained_tvb_starts_it_unchanged(tmp_path)
         init_weights(one, tmp_path / "tvb.pt")
 
 
+def test_a_global_layer_added_to_a_trained_tvb_starts_it_unchanged_and_moves_it_once_trained(tmp_path):
+    """A dense layer over the stride-16 maps (global_strides) starts as the identity, so a TVB with
+    it gives its checkpoint's outputs; with its output layer trained it changes them."""
+    from coperc.train import init_weights
+    torch.manual_seed(0)
+    source = build_model("tvb", SMALL).eval()
+    save(tmp_path / "tvb.pt", source, SMALL)
+    target = build_model("tvb", dataclasses.replace(SMALL, global_strides=(16,))).eval()
+    init_weights(target, tmp_path / "tvb.pt")
+    batch = make_batch(1, seed=3, targets=False)
+    with torch.no_grad():
+        a = target(batch, generator=torch.Generator().manual_seed(1))
+        b = source(batch, generator=torch.Generator().manual_seed(1))
+        torch.testing.assert_close(a["fused"], b["fused"])
+        torch.nn.init.normal_(target.encoder.global_layers[0].proj.weight)
+        moved = target(batch, generator=torch.Generator().manual_seed(1))
+    assert (moved["fused"] - b["fused"]).abs().amax() > 1e-4
+    with pytest.raises(ValueError, match="global_strides"):
+        dataclasses.replace(SMALL, global_strides=(12,))
+
+
 def test_an_image_head_is_added_to_and_dropped_from_a_trained_tvb_without_changing_it(tmp_path):
     """A TVB trained with image supervision starts from a checkpoint without the head (which gets
     the target's own start), and a plain TVB from one with it (the head is left out): the BEV

@@ -119,11 +119,12 @@ def test_every_shipped_config_loads(path):
 
 
 @pytest.mark.parametrize("name", ["coop.yaml", "coop-augmented.yaml", "tvb-stage21.yaml", "tvb-context8.yaml",
-                                  "cvt-stage27.yaml", "cvt-stage28.yaml"])
+                                  "tvb-global.yaml", "cvt-stage27.yaml", "cvt-stage28.yaml"])
 def test_configs_over_the_shipped_weights_fit_them(name):
-    """The cooperative TVBs, the next TVB and CVT stages and the context-block ablation start from the
-    shipped tvb.pt or cvt.pt: their model config must be that checkpoint's (the ablation's but for
-    its new block), or `coperc train` refuses its weights (new shipped weights need them edited)."""
+    """The cooperative TVBs, the next TVB and CVT stages and the context-block and global-layer
+    ablations start from the shipped tvb.pt or cvt.pt: their model config must be that checkpoint's
+    (an ablation's but for its new part), or `coperc train` refuses its weights (new shipped weights
+    need them edited)."""
     overrides = {"fusion": "fcooper"} if name.startswith("coop") else None
     config = load_train_config(ROOT / "configs" / name, overrides)
     assert config.init_from == f"coperc/weights/{config.kind}.pt" and not config.fresh

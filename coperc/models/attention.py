@@ -28,9 +28,15 @@ from coperc.models.views import Views, pixel_rays, project_to_cameras
 
 
 class CrossViewAttention(nn.Module):
-    """Multi-head cross-attention from BEV queries to every camera's feature tokens, + residual and MLP."""
+    """Multi-head cross-attention from BEV queries to every camera's feature tokens, + residual and MLP.
 
-    def __init__(self, dim: int, heads: int, feature_channels: int, mlp_ratio: int, chunk: int) -> None:
+    starts_at_zero False is CVT's layer, its output layer-normed. True makes it a residual added to
+    the tokens: no output norm, and the attention's and the MLP's last layers start at zero, so a
+    fresh layer is the identity (a global-context layer added to a trained encoder).
+    """
+
+    def __init__(self, dim: int, heads: int, feature_channels: int, mlp_ratio: int, chunk: int,
+                 starts_at_zero: bool = False) -> None:
         super().__init__()
         self.heads, self.chunk = heads, chunk
         self.bev_embed = nn.Linear(2, dim)
@@ -45,7 +51,11 @@ class CrossViewAttention(nn.Module):
         self.proj = nn.Linear(dim, dim)
         self.norm_mlp = nn.LayerNorm(dim)
         self.mlp = nn.Sequential(nn.Linear(dim, mlp_ratio * dim), nn.GELU(), nn.Linear(mlp_ratio * dim, dim))
-        self.norm_out = nn.LayerNorm(dim)
+        self.norm_out = None if starts_at_zero else nn.LayerNorm(dim)
+        if starts_at_zero:
+            for layer in (self.proj, self.mlp[-1]):
+                nn.init.zeros_(layer.weight)
+                nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor, features: torch.Tensor, bev_xy: torch.Tensor, views: Views) -> torch.Tensor:
         """Refine BEV tokens x (B, Q, D) from features (B, N, C, hf, wf); bev_xy (Q, 2) metres. Returns (B, Q, D)."""
@@ -81,7 +91,7 @@ class CrossViewAttention(nn.Module):
         out = torch.cat(outs, dim=2).transpose(1, 2).reshape(b, q_len, dim)
         z = x + self.proj(out)
         z = z + self.mlp(self.norm_mlp(z))
-        return self.norm_out(z)
+        return z if self.norm_out is None else self.norm_out(z)
 
 
 class ProjectedCrossViewAttention(nn.Module):

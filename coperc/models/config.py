@@ -51,6 +51,11 @@ class ModelConfig:
                                    # the geometry learned from data. False keeps older checkpoints loading.
     pillar_heights: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5)  # metres above the ground of a query cell's
                                    # points, with geometric_prior (cameras sit at 1.7 m, cars are ~1.5 m)
+    global_strides: tuple[int, ...] = ()  # backbone strides (16, 32 are cheap) at which a dense CVT layer
+                                   # follows the others: every query cell sees every camera's tokens at
+                                   # that scale, context that the geometric prior's pillar alone does not
+                                   # give. Each is a residual that starts at zero (attention.py), so it
+                                   # can be added to a trained model. () = none
     query_stride: int = 4          # BEV grid cells per query cell (power of two). TVB uses a finer
                                    # query than CVT: paper 128x128 query for a 256 grid (2) vs CVT's 1/8.
     attention_chunk: int = 4096    # queries per attention chunk: bounds the (chunk x cameras x keys)
@@ -140,6 +145,8 @@ class ModelConfig:
                                   or tuple(self.attend_strides) != (min(self.neck_strides),)):
             raise bad("neck_strides", "entries among 4, 8, 16, 32, with attend_strides (the finest of them,) "
                       "since the layer attends to the merged map")
+        if any(s not in (4, 8, 16, 32) for s in self.global_strides):
+            raise bad("global_strides", "entries among the backbone strides 4, 8, 16, 32")
         if not self.pillar_heights or any(not -5.0 <= z <= 20.0 for z in self.pillar_heights):
             raise bad("pillar_heights", "at least one height, each in [-5, 20] metres")
         if len(self.backbone_widths) != 4 or len(self.backbone_blocks) != 4 or min(self.backbone_blocks) < 1:

@@ -3,7 +3,9 @@
 A learned BEV query on `query_grid` (cell centres in the coperc.geometry.BevGrid convention)
 is refined by one cross-view attention layer per backbone scale in `attend_strides`, each
 followed by a residual conv block that mixes neighbouring BEV cells. The layers are CVT's dense
-attention or the geometric one (`ModelConfig.geometric_prior`, see attention.py).
+attention or the geometric one (`ModelConfig.geometric_prior`, see attention.py). Optional global
+layers (`ModelConfig.global_strides`) then add what every query sees densely of the backbone's
+coarse maps: residuals that start at zero.
 """
 
 from __future__ import annotations
@@ -31,13 +33,17 @@ class CrossViewEncoder(nn.Module):
 
     def __init__(self, backbone: ResNetBackbone, query_grid: BevGrid, dim: int, strides: Sequence[int],
                  layers: Sequence[nn.Module], metres: float, neck: FeatureMerge | None = None,
-                 image_head: ImageHead | None = None) -> None:
+                 image_head: ImageHead | None = None, global_strides: Sequence[int] = (),
+                 global_layers: Sequence[nn.Module] = ()) -> None:
         """layers[k] attends to the features at strides[k] (the backbone's, or the neck's merged map);
         coordinates are divided by `metres`. `image_head` (training only) supervises the features
-        of the first of them in image space."""
+        of the first of them in image space. global_layers[k] then adds to the tokens what it reads
+        of the backbone's own map at global_strides[k]."""
         super().__init__()
         if len(layers) != len(strides):
             raise ValueError(f"CrossViewEncoder: {len(layers)} attention layers for {len(strides)} strides")
+        if len(global_layers) != len(global_strides):
+            raise ValueError(f"CrossViewEncoder: {len(global_layers)} global layers for {len(global_strides)} strides")
         self.backbone, self.neck, self.image_head = backbone, neck, image_head
         self.strides = tuple(strides)
         self.query_hw = (query_grid.height, query_grid.width)
@@ -47,6 +53,8 @@ class CrossViewEncoder(nn.Module):
         self.query = nn.Parameter(0.1 * torch.randn(query_grid.height * query_grid.width, dim))
         self.layers = nn.ModuleList(layers)
         self.blocks = nn.ModuleList(BasicBlock(dim, dim) for _ in self.strides)
+        self.global_strides = tuple(global_strides)
+        self.global_layers = nn.ModuleList(global_layers)
 
     @classmethod
     def from_config(cls, cfg: ModelConfig) -> CrossViewEncoder:
@@ -62,8 +70,10 @@ class CrossViewEncoder(nn.Module):
         first = cfg.attend_strides[0]
         image_head = (ImageHead(channels[first], first) if cfg.image_depth_weight or cfg.image_class_weight
                       else None)
+        global_layers = [CrossViewAttention(*args, backbone.channels[s], cfg.mlp_ratio, cfg.attention_chunk,
+                                            starts_at_zero=True) for s in cfg.global_strides]
         return cls(backbone, cfg.query_grid, cfg.embed_dim, cfg.attend_strides, layers, max(cfg.grid.extent), neck,
-                   image_head)
+                   image_head, cfg.global_strides, global_layers)
 
     def forward(self, images: torch.Tensor, intrinsics: torch.Tensor, cam_to_ego: torch.Tensor,
                 return_image_features: bool = False) -> torch.Tensor | tuple[torch.Tensor, torch.Tensor]:
@@ -71,9 +81,8 @@ class CrossViewEncoder(nn.Module):
         with `return_image_features` also the camera features the first layer attends to
         (B * N, C, h', w'), for `image_losses`."""
         b, n = images.shape[:2]
-        features = self.backbone(images.flatten(0, 1))
-        if self.neck is not None:
-            features = self.neck(features)
+        backbone_features = self.backbone(images.flatten(0, 1))
+        features = backbone_features if self.neck is None else self.neck(backbone_features)
         views = Views(intrinsics, cam_to_ego, tuple(images.shape[-2:]), self.metres)
         x = self.query.expand(b, -1, -1)
         h, w = self.query_hw
@@ -81,6 +90,9 @@ class CrossViewEncoder(nn.Module):
             f = features[stride]
             x = layer(x, f.reshape(b, n, *f.shape[1:]), self.bev_xy, views)
             x = block(x.transpose(1, 2).reshape(b, -1, h, w)).flatten(2).transpose(1, 2)
+        for stride, layer in zip(self.global_strides, self.global_layers):
+            f = backbone_features[stride]
+            x = layer(x, f.reshape(b, n, *f.shape[1:]), self.bev_xy, views)
         x = x.transpose(1, 2).reshape(b, -1, h, w)
         return (x, features[self.strides[0]]) if return_image_features else x
 
