@@ -7,9 +7,10 @@
 # highway episodes more) in seeds 45 and 46, the twenty-eighth on data/v8 (32 rainy roundabout and
 # 32 rainy merge episodes more) in seeds 47 and 48, the twenty-ninth on data/v8 again in seeds 49
 # and 50; the shipped tvb.pt is the twenty-ninth's mean averaged with its start, soup28
-# (docs/model-card.md). The thirtieth ran it from that tvb.pt in seeds 51 and 52; its soup is
-# checkpoints/tvb-next.pt, not shipped (on test no better: the recipe has levelled off). The next
-# TVB stage starts here again, as configs/tvb-stage8.yaml served the eighth to nineteenth stages:
+# (docs/model-card.md). The thirtieth ran it from that tvb.pt in seeds 51 and 52; its soup was not
+# shipped (on test no better: the recipe has levelled off; configs/budget/ is the run from scratch
+# tried instead). A next TVB stage would start here again, as configs/tvb-stage8.yaml served the
+# eighth to nineteenth stages:
 #
 #   coperc train --config configs/tvb-stage21.yaml --data data/v8 --seed 53 --out runs/tvb-next-seed53   # and --seed 54
 #   coperc average runs/tvb-next-seed53/best.pt runs/tvb-next-seed54/best.pt --out runs/tvb-next/best.pt
