@@ -14,6 +14,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from coperc.models.config import BACKBONE_STRIDES
+
 
 class BasicBlock(nn.Module):
     """Two 3x3 convs with BatchNorm and a residual connection (1x1 projection when the shape changes)."""
@@ -38,7 +40,7 @@ class BasicBlock(nn.Module):
 class ResNetBackbone(nn.Module):
     """Image features at strides 4, 8, 16 and 32."""
 
-    strides = (4, 8, 16, 32)
+    strides = BACKBONE_STRIDES
 
     def __init__(self, widths: Sequence[int], blocks: Sequence[int]) -> None:
         super().__init__()

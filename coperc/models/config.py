@@ -18,6 +18,7 @@ from coperc.geometry import BevGrid
 from coperc.validate import expected, fits_type
 
 NUM_CLASSES = 3  # channel order: 0 vehicle, 1 drivable area, 2 lane
+BACKBONE_STRIDES = (4, 8, 16, 32)  # the scales backbone.ResNetBackbone returns
 
 
 def _is_power_of_two(n: int) -> bool:
@@ -139,13 +140,13 @@ class ModelConfig:
             raise bad("query_stride", f"a divisor of the grid {self.bev_height}x{self.bev_width}")
         if len(self.decoder_channels) != int(math.log2(self.query_stride)):
             raise bad("decoder_channels", f"log2(query_stride)={int(math.log2(self.query_stride))} entries")
-        if not self.attend_strides or any(s not in (4, 8, 16, 32) for s in self.attend_strides):
+        if not self.attend_strides or any(s not in BACKBONE_STRIDES for s in self.attend_strides):
             raise bad("attend_strides", "entries among the backbone strides 4, 8, 16, 32")
-        if self.neck_strides and (any(s not in (4, 8, 16, 32) for s in self.neck_strides)
+        if self.neck_strides and (any(s not in BACKBONE_STRIDES for s in self.neck_strides)
                                   or tuple(self.attend_strides) != (min(self.neck_strides),)):
             raise bad("neck_strides", "entries among 4, 8, 16, 32, with attend_strides (the finest of them,) "
                       "since the layer attends to the merged map")
-        if any(s not in (4, 8, 16, 32) for s in self.global_strides):
+        if any(s not in BACKBONE_STRIDES for s in self.global_strides):
             raise bad("global_strides", "entries among the backbone strides 4, 8, 16, 32")
         if not self.pillar_heights or any(not -5.0 <= z <= 20.0 for z in self.pillar_heights):
             raise bad("pillar_heights", "at least one height, each in [-5, 20] metres")
