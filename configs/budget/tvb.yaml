@@ -1,6 +1,6 @@
 # A single run from scratch, to see how much of the shipped chain's 26 CPU-hours the recipe needs.
-# Run to its end on 2026-12-24 (219.9 min of training; its best.pt is checkpoints/budget-tvb.pt): behind
-# the chain's soup29 on 7 of 12 validate class-splits, so not shipped (docs/model-card.md).
+# Run to its end on 2026-12-24 (219.9 min of training): behind the chain's soup29 on 7 of 12 validate
+# class-splits, so not shipped (docs/model-card.md); configs/budget/tvb-long.yaml runs it longer.
 # The shipped tvb.pt is the end of a chain of thirty stages, each 2000 steps from the one before,
 # its architecture and data changed along the way (docs/model-card.md, "Training"). This run has
 # the final architecture and the final data from step 0, and one learning-rate schedule: the
